@@ -1,0 +1,89 @@
+"""Reading and writing videos with PyAV (FFmpeg), the way a user's recording is read."""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+from typing import Iterable, Iterator
+
+import av
+import numpy as np
+
+
+class VideoError(ValueError):
+    """A video file that cannot be read or written."""
+
+
+def write_video(path: str | os.PathLike, frames: Iterable[np.ndarray], fps: int = 30, crf: int = 20) -> int:
+    """Encode RGB uint8 frames (H, W, 3) to an H.264 MP4; returns the number of frames.
+
+    The file appears under its final name only once it is complete (written beside it, then
+    renamed), so an interrupted write never leaves a truncated video behind.
+    """
+    path = Path(path)
+    tmp = path.with_name(path.name + ".partial.mp4")
+    count = 0
+    container = av.open(str(tmp), mode="w")
+    try:
+        stream = None
+        for frame in frames:
+            frame = np.ascontiguousarray(frame, dtype=np.uint8)
+            if frame.ndim != 3 or frame.shape[2] != 3:
+                raise VideoError(f"frames must be (H, W, 3) RGB, got shape {frame.shape}")
+            if stream is None:
+                h, w = frame.shape[:2]
+                if h % 2 or w % 2:
+                    raise VideoError(f"H.264 needs even frame sizes, got {w}x{h}")
+                stream = container.add_stream("libx264", rate=fps)
+                stream.width, stream.height = w, h
+                stream.pix_fmt = "yuv420p"
+                stream.options = {"crf": str(crf), "preset": "veryfast"}
+                size = (h, w)
+            elif frame.shape[:2] != size:
+                raise VideoError(f"frame {count} has size {frame.shape[1]}x{frame.shape[0]}, expected {size[1]}x{size[0]}")
+            for packet in stream.encode(av.VideoFrame.from_ndarray(frame, format="rgb24")):
+                container.mux(packet)
+            count += 1
+        if stream is None:
+            raise VideoError("no frames to write")
+        for packet in stream.encode():
+            container.mux(packet)
+    except BaseException:
+        container.close()
+        tmp.unlink(missing_ok=True)
+        raise
+    container.close()
+    os.replace(tmp, path)
+    return count
+
+
+def iter_video(path: str | os.PathLike) -> Iterator[np.ndarray]:
+    """Yield the frames of any video file FFmpeg can decode, as RGB uint8 arrays (H, W, 3)."""
+    path = Path(path)
+    if not path.is_file():
+        raise VideoError(f"video file not found: {path}")
+    try:
+        container = av.open(str(path))
+    except av.error.FFmpegError as exc:
+        raise VideoError(f"cannot read video {path}: {exc}") from None
+    with container:
+        if not container.streams.video:
+            raise VideoError(f"no video stream in {path}")
+        stream = container.streams.video[0]
+        stream.thread_type = "AUTO"
+        try:
+            for frame in container.decode(stream):
+                yield frame.to_ndarray(format="rgb24")
+        except av.error.FFmpegError as exc:
+            raise VideoError(f"damaged video {path}: {exc}") from None
+
+
+def read_video(path: str | os.PathLike) -> np.ndarray:
+    """All frames of a video as one (N, H, W, 3) uint8 array."""
+    frames = list(iter_video(path))
+    if not frames:
+        raise VideoError(f"video has no frames: {path}")
+    sizes = {f.shape for f in frames}
+    if len(sizes) > 1:
+        raise VideoError(f"video {path} has frames of mixed sizes: {sorted(sizes)}")
+    return np.stack(frames)
