@@ -1,0 +1,143 @@
+"""The `nolo` command line: a thin layer over the Python API."""
+
+from __future__ import annotations
+
+import sys
+import time
+from pathlib import Path
+
+import typer
+
+app = typer.Typer(add_completion=False, no_args_is_help=True, help="Video navigation from one walk-through video (NOLO).")
+
+DEMO_SCENES = ("apartments-t01-l1", "apartments-t02-l2", "apartments-t13-l1", "buildings-071")
+
+
+def _fail(message: str) -> None:
+    typer.secho(f"error: {message}", fg="red", err=True)
+    raise typer.Exit(2)
+
+
+def _scene_ids(family: str, split: str, scenes: list[str] | None, limit: int | None) -> list[str]:
+    from nolo.simulator.scenes import parse_scene_id, scene_id, split_scenes
+
+    if scenes:
+        for s in scenes:
+            parse_scene_id(s)
+        ids = list(scenes)
+    else:
+        ids = [scene_id(family, topo, lay) for topo, lay in split_scenes(family, split)]
+    return ids[:limit] if limit else ids
+
+
+@app.command()
+def collect(
+    out: Path = typer.Option(..., "--out", "-o", help="Dataset folder to write scenes into."),
+    family: str = typer.Option("apartments", help="Scene family: apartments or buildings."),
+    split: str = typer.Option("train", help="apartments: train, unseen_layout, unseen_room; buildings: train, test; or all."),
+    scenes: list[str] | None = typer.Option(None, "--scene", help="Collect these scene ids instead (repeatable)."),
+    limit: int | None = typer.Option(None, help="Only the first N scenes of the split."),
+    resolution: int = typer.Option(224, help="Frame size in pixels (64-224, even)."),
+    frames: int = typer.Option(900, help="Frames per context video."),
+    rollouts: int = typer.Option(5, help="Collector rollouts per scene (best one kept)."),
+    episodes: int = typer.Option(10, help="Evaluation episodes per goal object and protocol."),
+    workers: int = typer.Option(2, help="Parallel worker processes."),
+    seed: int = typer.Option(0, help="Base seed."),
+) -> None:
+    """Collect context videos, goal images and evaluation episodes (resumable)."""
+    from nolo.data.collect import CollectConfig
+    from nolo.data.collect import collect as run_collect
+    from nolo.data.dataset import DatasetError
+    from nolo.simulator.protocol import SimulatorConfig
+
+    try:
+        ids = _scene_ids(family, split, scenes, limit)
+        sim_cfg = SimulatorConfig(resolution=resolution)
+        cfg = CollectConfig(num_frames=frames, rollouts=rollouts, episodes_per_goal=episodes, seed=seed)
+        t0 = time.time()
+        stats = run_collect(ids, out, sim_cfg, cfg, workers=workers)
+    except (ValueError, DatasetError) as exc:
+        _fail(str(exc))
+    done = [s for s in stats if not s.skipped]
+    typer.echo(
+        f"{len(done)} scenes collected, {len(stats) - len(done)} already complete, into {out} "
+        f"in {time.time() - t0:.0f} s ({sum(s.frames for s in done)} frames)"
+    )
+
+
+@app.command()
+def info(dataset: Path = typer.Argument(..., help="Dataset folder.")) -> None:
+    """Summarise a dataset folder: scenes per family and split, frames, goals, episodes."""
+    from collections import Counter
+
+    from nolo.data.dataset import Dataset, DatasetError
+
+    try:
+        ds = Dataset(dataset)
+        counts: Counter = Counter()
+        goals: Counter = Counter()
+        eps: Counter = Counter()
+        for sc in ds.scenes():
+            key = (sc.family, sc.split)
+            counts[key] += 1
+            goals[key] += len(sc.goals)
+            eps[key] += sum(len(sc.episodes(p)) for p in ("random", "trajectory"))
+    except DatasetError as exc:
+        _fail(str(exc))
+    typer.echo("family      split          scenes  goal images  episodes")
+    for (fam, sp), n in sorted(counts.items()):
+        typer.echo(f"{fam:<11} {sp:<14} {n:>6}  {goals[(fam, sp)]:>11}  {eps[(fam, sp)]:>8}")
+
+
+@app.command("map")
+def map_(
+    scene: Path = typer.Argument(..., help="A collected scene folder."),
+    out: Path = typer.Option(None, "--out", "-o", help="Folder for the PNGs (default: the scene folder)."),
+) -> None:
+    """Write a scene's top-down map with its context trajectory, and contact sheets of frames and goals."""
+    from nolo.data.dataset import DatasetError, SceneRecord
+    from nolo.data.pictures import write_scene_pictures
+
+    try:
+        for p in write_scene_pictures(SceneRecord(scene), out or scene):
+            typer.echo(str(p))
+    except DatasetError as exc:
+        _fail(str(exc))
+
+
+@app.command()
+def demo(
+    out: Path = typer.Option(Path("demo"), "--out", "-o", help="Folder for the demo's dataset and pictures."),
+    resolution: int = typer.Option(224, help="Frame size in pixels."),
+    workers: int = typer.Option(2, help="Parallel worker processes."),
+) -> None:
+    """The main job on the embedded simulator: collect a small split and write its pictures."""
+    from nolo.data.collect import CollectConfig
+    from nolo.data.collect import collect as run_collect
+    from nolo.data.dataset import Dataset
+    from nolo.data.pictures import write_scene_pictures
+    from nolo.simulator.protocol import SimulatorConfig
+
+    t0 = time.time()
+    typer.echo(f"[demo] collecting {len(DEMO_SCENES)} scenes at {resolution} px into {out / 'dataset'}")
+    run_collect(list(DEMO_SCENES), out / "dataset", SimulatorConfig(resolution=resolution), CollectConfig(), workers=workers)
+    ds = Dataset(out / "dataset")
+    for sc in ds.scenes():
+        write_scene_pictures(sc, out / "pictures")
+        typer.echo(
+            f"[demo] {sc.scene_id:<20} {sc.split:<13} frames={sc.num_frames} collisions={int(sc.collisions.sum())} "
+            f"objects seen={len(sc.meta['objects_seen'])}/{len(sc.objects)} goal images={len(sc.goals)} "
+            f"episodes={len(sc.episodes('random'))}+{len(sc.episodes('trajectory'))}"
+        )
+    typer.echo(f"[demo] pictures in {out / 'pictures'}; done in {time.time() - t0:.0f} s")
+
+
+def main() -> None:
+    try:
+        app()
+    except KeyboardInterrupt:
+        sys.exit(130)
+
+
+if __name__ == "__main__":
+    main()
