@@ -1,0 +1,217 @@
+"""Training samples built the way the authors build them (hindsight goals from the context video).
+
+A sample from scene i with goal index idx (horizon <= idx < N):
+
+    goal          = frame idx of the context video (hindsight: the video's own future)
+    observations  = frames idx-horizon .. idx-1
+    actions       = labels of those steps as semantic classes (nolo.actions.to_semantic,
+                    run lengths counted over the whole video)
+    reward = done = 1 at the last step only (its action reaches the goal frame)
+    context       = the whole video (shortened to model.context_length tokens if selected)
+
+Visual inputs are cached encoder features in "frozen" mode and resized uint8 frames in
+"finetune" mode; indexing is the same for both, so the sampler does not care which.
+"""
+
+from __future__ import annotations
+
+import os
+from collections import OrderedDict
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+from torch import Tensor
+
+from nolo.actions import to_semantic
+from nolo.data.dataset import Dataset, SceneRecord
+from nolo.model.encoders import FeatureCache, build_goal_encoder, resize_frames
+from nolo.model.vn_bert import NO_ACTION
+from nolo.training.config import Config
+
+
+@dataclass
+class SceneData:
+    scene_id: str
+    num_frames: int
+    semantic: np.ndarray  # (N-1,) int64 semantic class of each step's label
+    confidence: np.ndarray  # (N-1,) float32
+    goal: Tensor  # (N, goal_dim) frozen goal-encoder features of every frame
+    candidates: np.ndarray  # frame indices the context may use (after near-duplicate removal)
+
+
+def scene_semantic_labels(scene: SceneRecord, source: str) -> tuple[np.ndarray, np.ndarray]:
+    """Labels ``source`` of a scene as semantic classes (N-1,) and their confidences."""
+    labels = scene.labels(source)
+    try:
+        semantic = to_semantic(labels.actions)
+    except ValueError as exc:
+        raise ValueError(f"scene {scene.scene_id}, labels {source!r}: {exc}") from None
+    return semantic, labels.confidence.astype(np.float32)
+
+
+def dedup_indices(features: Tensor, threshold: float) -> np.ndarray:
+    """Greedy near-duplicate removal: keep a frame when its cosine similarity to the last kept
+    frame is at most ``threshold``. The last frame is always kept (it may be the final goal view)."""
+    f = torch.nn.functional.normalize(features.float(), dim=-1)
+    keep = [0]
+    for t in range(1, len(f)):
+        if float(f[t] @ f[keep[-1]]) <= threshold:
+            keep.append(t)
+    if keep[-1] != len(f) - 1:
+        keep.append(len(f) - 1)
+    return np.asarray(keep, dtype=np.int64)
+
+
+def select_context(candidates: np.ndarray, length: int, rng: np.random.Generator | None) -> np.ndarray:
+    """At most ``length`` of ``candidates`` (sorted frame indices), one per equal-width bin: a random
+    member of each bin when ``rng`` is given (augmentation), else the bin centre."""
+    n = len(candidates)
+    if n <= length:
+        return candidates
+    edges = np.linspace(0, n, length + 1)
+    lo = np.ceil(edges[:-1]).astype(np.int64)
+    hi = np.maximum(np.ceil(edges[1:]).astype(np.int64), lo + 1)
+    pos = rng.integers(lo, hi) if rng is not None else (lo + hi - 1) // 2
+    return candidates[pos]
+
+
+class TrainingData:
+    """Every training scene's labels and goal features, plus the visual inputs on demand."""
+
+    def __init__(self, cfg: Config, dataset_root: str | os.PathLike, log=print):
+        m, t = cfg.model, cfg.train
+        self.cfg = cfg
+        self.dataset = Dataset(dataset_root)
+        scenes = self.dataset.scenes(t.family, t.split)
+        if not scenes:
+            raise ValueError(f"no scenes with split={t.split!r} family={t.family!r} in {dataset_root}")
+        cache_dir = t.cache_dir or str(Path(dataset_root) / ".nolo_cache" / "features")
+        self.cache = FeatureCache(cache_dir)
+        self._goal_encoder = None
+        self._visual_encoder = None
+        self._frames: OrderedDict[str, Tensor] = OrderedDict()
+        self.records: dict[str, SceneRecord] = {}
+        self.visual: dict[str, Tensor] = {}
+        self.scenes: list[SceneData] = []
+        for scene in scenes:
+            if scene.num_frames <= t.horizon:
+                log(f"skipping scene {scene.scene_id}: {scene.num_frames} frames, horizon {t.horizon} needs more")
+                continue
+            semantic, confidence = scene_semantic_labels(scene, t.labels)
+            goal = self._features(scene, m.goal_encoder, m.goal_weights)
+            if m.visual_mode == "frozen":
+                same = (m.visual_encoder, m.visual_weights) == (m.goal_encoder, m.goal_weights)
+                self.visual[scene.scene_id] = goal if same else self._features(scene, m.visual_encoder, m.visual_weights)
+            if m.context_select == "dedup":
+                candidates = dedup_indices(goal, m.dedup_threshold)
+            else:
+                candidates = np.arange(scene.num_frames)
+                if m.context_select == "all" and scene.num_frames > m.context_length:
+                    raise ValueError(
+                        f"scene {scene.scene_id} has {scene.num_frames} frames but model.context_length is "
+                        f"{m.context_length}; raise it or set model.context_select=uniform"
+                    )
+            self.records[scene.scene_id] = scene
+            self.scenes.append(SceneData(scene.scene_id, scene.num_frames, semantic, confidence, goal, candidates))
+        if not self.scenes:
+            raise ValueError(f"no scene in {dataset_root} is longer than train.horizon={t.horizon} frames")
+        self._goal_encoder = None  # free it: features are cached
+
+    def _features(self, scene: SceneRecord, name: str, weights: str | None) -> Tensor:
+        m = self.cfg.model
+        path = self.cache.path(scene.scene_id, name, m.image_size, weights)
+        encoder = None
+        if not path.is_file():
+            if self._goal_encoder is None or self._goal_encoder.name != name:
+                self._goal_encoder = build_goal_encoder(name, weights)
+            encoder = self._goal_encoder
+        return self.cache.get(scene, name, m.image_size, weights, encoder=encoder, frames=self._scene_frames(scene) if encoder else None)
+
+    def _scene_frames(self, scene: SceneRecord) -> Tensor:
+        """Resized uint8 frames (N, 3, S, S), a few scenes kept in memory."""
+        if scene.scene_id in self._frames:
+            self._frames.move_to_end(scene.scene_id)
+            return self._frames[scene.scene_id]
+        frames = resize_frames(scene.frames(), self.cfg.model.image_size)
+        self._frames[scene.scene_id] = frames
+        while len(self._frames) > 4:
+            self._frames.popitem(last=False)
+        return frames
+
+    def visual_inputs(self, scene_id: str) -> Tensor:
+        if self.cfg.model.visual_mode == "frozen":
+            return self.visual[scene_id]
+        return self._scene_frames(self.records[scene_id])
+
+
+class Sampler:
+    """Draws batches; its only state is a numpy Generator, saved with every checkpoint."""
+
+    def __init__(self, data: TrainingData, cfg: Config, seed: int):
+        self.data, self.cfg = data, cfg
+        self.rng = np.random.default_rng(seed)
+
+    def state(self) -> dict:
+        return self.rng.bit_generator.state
+
+    def set_state(self, state: dict) -> None:
+        self.rng.bit_generator.state = state
+
+    def sample(self, batch_size: int | None = None, augment: bool | None = None) -> dict[str, Tensor]:
+        m, t = self.cfg.model, self.cfg.train
+        B = batch_size or t.batch_size
+        augment = t.context_aug if augment is None else augment
+        G = min(t.scenes_per_batch, B)
+        n_scenes = len(self.data.scenes)
+        scene_ids = self.rng.choice(n_scenes, size=G, replace=G > n_scenes)
+        per = [B // G + (1 if g < B % G else 0) for g in range(G)]
+        L = min(m.context_length, max(len(self.data.scenes[s].candidates) for s in scene_ids))
+        ctx_inputs, ctx_actions, ctx_mask, ctx_len = [], [], [], []
+        obs, goal, actions, conf, group = [], [], [], [], []
+        for g, s in enumerate(scene_ids):
+            sd = self.data.scenes[s]
+            vis = self.data.visual_inputs(sd.scene_id)
+            idx = select_context(sd.candidates, m.context_length, self.rng if augment else None)
+            n = len(idx)
+            acts = np.full(n, NO_ACTION, dtype=np.int64)
+            has_action = idx < sd.num_frames - 1
+            acts[has_action] = sd.semantic[idx[has_action]]
+            pad = L - n
+            ci = vis[torch.from_numpy(idx)]
+            if pad:
+                ci = torch.cat([ci, ci.new_zeros(pad, *ci.shape[1:])])
+            mask = np.concatenate([np.ones(n, bool), np.zeros(pad, bool)])
+            if augment and t.token_drop > 0 and n > 1:
+                drop = self.rng.random(n) < t.token_drop
+                if drop.all():
+                    drop[self.rng.integers(n)] = False
+                mask[:n] &= ~drop
+            ctx_inputs.append(ci)
+            ctx_actions.append(np.concatenate([acts, np.full(pad, NO_ACTION)]))
+            ctx_mask.append(mask)
+            ctx_len.append(n)
+            goals = self.rng.integers(t.horizon, sd.num_frames, size=per[g])
+            for gi in goals:
+                steps = np.arange(gi - t.horizon, gi)
+                obs.append(vis[torch.from_numpy(steps)])
+                goal.append(sd.goal[gi])
+                actions.append(sd.semantic[steps])
+                conf.append(sd.confidence[steps])
+                group.append(g)
+        done = torch.zeros(B, t.horizon)
+        done[:, -1] = 1.0
+        return {
+            "ctx_inputs": torch.stack(ctx_inputs),
+            "ctx_actions": torch.from_numpy(np.stack(ctx_actions)),
+            "ctx_mask": torch.from_numpy(np.stack(ctx_mask)),
+            "ctx_len": torch.tensor(ctx_len),
+            "group": torch.tensor(group),
+            "obs_inputs": torch.stack(obs),
+            "goal": torch.stack(goal).float(),
+            "actions": torch.from_numpy(np.stack(actions)),
+            "confidence": torch.from_numpy(np.stack(conf)),
+            "reward": done.clone(),
+            "done": done,
+        }
