@@ -1,0 +1,288 @@
+"""Label videos, scenes and whole datasets with pseudo actions (the functions `nolo label` calls)."""
+
+from __future__ import annotations
+
+import os
+import time
+from collections.abc import Iterable, Sequence
+from pathlib import Path
+from typing import Any
+
+import cv2
+import numpy as np
+
+from nolo.actions import ACTION_NAMES
+from nolo.data.dataset import Dataset, DatasetError, Labels, SceneRecord, labels_path, read_labels, write_labels
+from nolo.labeling.flow import FlowBackend, available_backends, get_backend
+from nolo.labeling.matching import MATCHERS, MatchScorer
+from nolo.labeling.rule import DenseScorer, PairDetails, label_pairs
+
+LABELER_VERSION = 1
+DEFAULT_BACKEND = "dis"
+DEFAULT_WIDTH = 48  # working width for dense flow: turns and steps stay clear, and it is fast
+MATCH_WIDTH = 160  # keypoint detectors need more pixels than dense flow
+STATIC_WIDTH = 48  # the no-motion test always runs at this width, so it means the same for every backend
+VIDEO_SUFFIXES = (".mp4", ".mov", ".avi", ".mkv", ".webm", ".m4v")
+
+
+class LabelingError(ValueError):
+    """A video that cannot be labelled."""
+
+
+class UnreadableVideoError(LabelingError):
+    pass
+
+
+class VideoTooShortError(LabelingError):
+    pass
+
+
+class MixedFrameSizeError(LabelingError):
+    pass
+
+
+def backend_names() -> list[str]:
+    """Every name `backend=` accepts."""
+    return sorted(set(available_backends()) | {"matching", *MATCHERS})
+
+
+def _resize_gray(gray: np.ndarray, width: int) -> np.ndarray:
+    h, w = gray.shape
+    if w == width:
+        return np.ascontiguousarray(gray)
+    height = max(8, int(round(h * width / w)))
+    return cv2.resize(gray, (width, height), interpolation=cv2.INTER_AREA)
+
+
+def _to_gray(frame: np.ndarray) -> np.ndarray:
+    frame = np.asarray(frame)
+    if frame.ndim == 2:
+        return frame.astype(np.uint8, copy=False)
+    if frame.ndim == 3 and frame.shape[2] in (3, 4):
+        return cv2.cvtColor(np.ascontiguousarray(frame[..., :3], dtype=np.uint8), cv2.COLOR_RGB2GRAY)
+    raise LabelingError(f"frames must be (H, W), (H, W, 3) or (H, W, 4), got shape {frame.shape}")
+
+
+def _iter_gray_video(path: Path, threads: int = 0) -> Iterable[np.ndarray]:
+    """Decode straight to grey (the labeler never needs colour): cheaper than RGB."""
+    import av
+
+    if not path.is_file():
+        raise UnreadableVideoError(f"video file not found: {path}")
+    try:
+        container = av.open(str(path))
+    except (av.error.FFmpegError, OSError) as exc:
+        raise UnreadableVideoError(f"cannot read video {path}: {exc}") from None
+    with container:
+        if not container.streams.video:
+            raise UnreadableVideoError(f"no video stream in {path}")
+        stream = container.streams.video[0]
+        if threads > 0:
+            stream.thread_count = threads
+        else:
+            stream.thread_type = "AUTO"
+        try:
+            for frame in container.decode(stream):
+                yield frame.to_ndarray(format="gray")
+        except av.error.FFmpegError as exc:
+            raise UnreadableVideoError(f"damaged video {path}: {exc}") from None
+
+
+def load_frames(source, widths: Sequence[int], decode_threads: int = 0) -> tuple[list[list[np.ndarray]], tuple[int, int], str]:
+    """Grey frames of a video file or an array/list of frames, resized to each width in `widths`.
+
+    Returns (one frame list per width, original (H, W), a name for messages).
+    """
+    if isinstance(source, (str, os.PathLike)):
+        label = str(source)
+        frames_iter = _iter_gray_video(Path(source), decode_threads)
+    else:
+        label = "the given frames"
+        frames_iter = (_to_gray(f) for f in source)
+    outs: list[list[np.ndarray]] = [[] for _ in widths]
+    size = None
+    for i, g in enumerate(frames_iter):
+        if size is None:
+            size = g.shape
+        elif g.shape != size:
+            raise MixedFrameSizeError(f"{label}: frame {i} is {g.shape[1]}x{g.shape[0]}, the first was {size[1]}x{size[0]}")
+        for out, w in zip(outs, widths):
+            out.append(_resize_gray(g, w))
+    n = len(outs[0]) if outs else 0
+    if n < 2:
+        raise VideoTooShortError(f"{label}: {n} frame(s); labeling needs at least 2")
+    return outs, size, label
+
+
+def make_scorer(backend: str | FlowBackend | Any = DEFAULT_BACKEND, **options: Any):
+    """The pair scorer for a backend name: dense flow backends, or "orb"/"sift"/"matching" keypoints."""
+    if isinstance(backend, str) and backend in ("matching", *MATCHERS):
+        detector = options.pop("detector", "orb" if backend == "matching" else backend)
+        return MatchScorer(detector=detector, **options)
+    if hasattr(backend, "prepare") and hasattr(backend, "errors"):
+        return backend
+    return DenseScorer(get_backend(backend, **options))
+
+
+def label_video(
+    source,
+    backend: str | FlowBackend = DEFAULT_BACKEND,
+    *,
+    name: str | None = None,
+    width: int | None = None,
+    backend_options: dict[str, Any] | None = None,
+    decode_threads: int = 0,
+    return_details: bool = False,
+) -> Labels | tuple[Labels, PairDetails]:
+    """Pseudo action labels for a video file or a sequence of frames (RGB or grey, one size).
+
+    Nothing but the pixels is used: no ground truth, no camera intrinsics. `width` is the
+    working width frames are resized to (default 48 for dense flow, 160 for matching).
+    """
+    scorer = make_scorer(backend, **dict(backend_options or {}))
+    is_match = isinstance(scorer, MatchScorer)
+    if width is None:
+        width = MATCH_WIDTH if is_match else DEFAULT_WIDTH
+    t0 = time.perf_counter()
+    widths = [width] if width == STATIC_WIDTH else [width, STATIC_WIDTH]
+    outs, (h, w), label = load_frames(source, widths, decode_threads)
+    frames, small = outs[0], outs[-1]
+    actions, confidence, details = label_pairs(frames, scorer, static_frames=small)
+    describe = scorer.describe() if is_match else scorer.backend.describe()
+    counts = {ACTION_NAMES[a]: int((actions == a).sum()) for a in range(3)}
+    info = {
+        "labeler": "nolo.labeling",
+        "labeler_version": LABELER_VERSION,
+        **describe,
+        "working_width": int(width),
+        "video_size": [int(w), int(h)],
+        "num_frames": len(frames),
+        "source": label if isinstance(source, (str, os.PathLike)) else None,
+        "calibration": details.calibration,
+        "static_pairs": int(details.static.sum()),
+        "counts": counts,
+        "mean_confidence": round(float(confidence.mean()), 4),
+        "seconds": round(time.perf_counter() - t0, 3),
+    }
+    labels = Labels(name=name or default_label_name(backend), actions=actions, confidence=confidence, info=info)
+    return (labels, details) if return_details else labels
+
+
+def default_label_name(backend) -> str:
+    """The label file name a backend writes by default: labels/<name>.json."""
+    return backend if isinstance(backend, str) else getattr(backend, "name", "custom")
+
+
+def labels_valid(path: Path, num_frames: int) -> bool:
+    """An existing label file that reads back whole and fits the video (so it can be skipped)."""
+    if not path.is_file():
+        return False
+    try:
+        labels = read_labels(path)
+    except (DatasetError, ValueError, OSError):
+        return False
+    return len(labels.actions) == num_frames - 1 and bool(np.isin(labels.actions, (0, 1, 2)).all())
+
+
+def label_scene(
+    scene: SceneRecord | str | os.PathLike,
+    backend: str | FlowBackend = DEFAULT_BACKEND,
+    *,
+    name: str | None = None,
+    overwrite: bool = False,
+    **kwargs: Any,
+) -> Labels:
+    """Label one scene's context video and write <scene>/labels/<name>.json.
+
+    Reads only the video (never the scene's ground-truth actions). An existing valid label
+    file is kept unless `overwrite`.
+    """
+    scene = scene if isinstance(scene, SceneRecord) else SceneRecord(scene)
+    name = name or default_label_name(backend)
+    path = labels_path(scene.path, name)
+    if not overwrite and labels_valid(path, scene.num_frames):
+        return read_labels(path)
+    labels = label_video(scene.video_path, backend, name=name, **kwargs)
+    if len(labels.actions) != scene.num_frames - 1:
+        raise DatasetError(f"{scene.video_path}: decoded {len(labels.actions) + 1} frames, meta.json says {scene.num_frames}")
+    labels.info["scene_id"] = scene.scene_id
+    write_labels(path, labels)
+    return labels
+
+
+def label_dataset(
+    root: str | os.PathLike,
+    backend: str | FlowBackend = DEFAULT_BACKEND,
+    *,
+    name: str | None = None,
+    overwrite: bool = False,
+    progress: bool = True,
+    family: str | None = None,
+    split: str | None = None,
+    **kwargs: Any,
+) -> dict[str, Any]:
+    """Label every scene of a dataset folder; resumable (scenes with a valid label file are skipped).
+
+    Returns a summary: scenes labelled / skipped, and the label name.
+    """
+    from tqdm import tqdm
+
+    ds = Dataset(root)
+    name = name or default_label_name(backend)
+    ids = ds.scene_ids(family=family, split=split)
+    done, skipped = [], []
+    bar = tqdm(ids, desc=f"labeling ({name})", unit="scene", disable=not progress)
+    for sid in bar:
+        scene = ds.scene(sid)
+        if not overwrite and labels_valid(scene.labels_path(name), scene.num_frames):
+            skipped.append(sid)
+            continue
+        bar.set_postfix_str(sid)
+        label_scene(scene, backend, name=name, overwrite=True, **kwargs)
+        done.append(sid)
+    return {"name": name, "labelled": done, "skipped": skipped, "scenes": len(ids)}
+
+
+def video_labels_path(video: str | os.PathLike) -> Path:
+    """Where a user's video's labels go: beside it, myvideo.mp4 -> myvideo.labels.json."""
+    video = Path(video)
+    return video.with_name(f"{video.stem}.labels.json")
+
+
+def label_video_file(
+    video: str | os.PathLike,
+    backend: str | FlowBackend = DEFAULT_BACKEND,
+    *,
+    out: str | os.PathLike | None = None,
+    **kwargs: Any,
+) -> Path:
+    """Label a user's video file and write readable JSON beside it (or to `out`); returns the path."""
+    labels = label_video(video, backend, **kwargs)
+    path = Path(out) if out is not None else video_labels_path(video)
+    write_labels(path, labels)
+    return path
+
+
+def label_path(
+    path: str | os.PathLike,
+    backend: str | FlowBackend = DEFAULT_BACKEND,
+    *,
+    overwrite: bool = False,
+    progress: bool = True,
+    **kwargs: Any,
+) -> dict[str, Any]:
+    """What `nolo label PATH --backend B` does: a dataset folder, one scene folder, or a video file.
+
+    Returns a summary dict: {"kind": "dataset"|"scene"|"video", ...}.
+    """
+    path = Path(path)
+    if path.is_file():
+        out = label_video_file(path, backend, **kwargs)
+        labels = read_labels(out)
+        return {"kind": "video", "labels_path": str(out), "pairs": len(labels.actions), "counts": labels.info.get("counts")}
+    if path.is_dir() and (path / "meta.json").is_file():
+        labels = label_scene(path, backend, overwrite=overwrite, **kwargs)
+        return {"kind": "scene", "labels_path": str(labels_path(path, labels.name)), "counts": labels.info.get("counts")}
+    if path.is_dir():
+        return {"kind": "dataset", **label_dataset(path, backend, overwrite=overwrite, progress=progress, **kwargs)}
+    raise UnreadableVideoError(f"not a video file, scene folder or dataset folder: {path}")

@@ -1,0 +1,237 @@
+"""From frame pairs to actions: motion hypotheses, per-video self-calibration, decision, confidence.
+
+Why hypotheses and not a threshold on raw flow: a 30 degree turn shifts the image by about a
+third of its width (more with a narrower lens). Classic flow (DIS, Farneback) cannot follow
+such a jump from a zero start and reports near-zero flow for most turns. So every pair is
+scored under a few explicit camera motions; each motion pre-warps the second frame, the
+flow backend measures what is left, and the photometric residual after that flow says how
+well the motion explains the pair:
+
+* forward: a zoom about the image centre by z in FORWARD_ZOOMS (1.0 = no or far motion;
+  larger for a 0.25 m step towards a near wall; zoom does not depend on the field of view);
+* turn left: the image content shifts right by +c (flow x > 0);
+* turn right: shift by -c.
+
+c (the turn's image shift as a fraction of the width) is not known: it depends on the turn
+angle and the field of view. It is calibrated per video without labels: the pairs worst
+explained by forward motion are searched over a grid of shifts of both signs, each pair that
+a shift explains clearly better than forward motion votes for |shift| (weighted by how much
+better), and c is the weighted mode. Left and right turns have the same magnitude, so they
+pool into one estimate. Pairs whose frames are (almost) identical are blocked forward moves
+and are labelled MOVE_FORWARD with confidence 1.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any
+
+import cv2
+import numpy as np
+
+from nolo.actions import Action
+
+FORWARD_ZOOMS = (1.0, 1.3, 1.7)
+# Mean absolute grey-level difference (0-255 scale, working resolution) below which a pair
+# counts as "no motion": H.264 noise on an unchanged frame stays well below it, and any real
+# 0.25 m step or turn changes the frame by several grey levels on average.
+STATIC_MAD = 1.0
+CALIB_SHIFTS = (0.08, 0.7)  # range of turn shifts searched, fraction of width (a 30 deg turn: ~0.2-0.65)
+CALIB_PAIRS = 60  # pairs used to calibrate c
+MIN_VOTES = 2.0  # below this total vote weight the video is taken to contain no turns
+MIN_OVERLAP = 0.15
+TEXTURE_FLOOR = 1.0  # grey levels per pixel: keeps a blank frame's ratio finite  # a hypothesis leaving less of the frame comparable than this is not scored
+
+
+@dataclass
+class PairDetails:
+    """Per-pair quantities behind the labels (for diagnosis and the benchmark)."""
+
+    errors: np.ndarray  # (N-1, 3) residual of forward / left / right; nan where not scored
+    static: np.ndarray  # (N-1,) bool
+    calibration: dict[str, Any] = field(default_factory=dict)
+
+
+class DenseScorer:
+    """Scores hypotheses with a dense flow backend: residual after hypothesis warp + flow."""
+
+    def __init__(self, backend):
+        self.backend = backend
+        self._grid: dict[tuple[int, int], tuple[np.ndarray, np.ndarray]] = {}
+
+    def grid(self, h: int, w: int):
+        if (h, w) not in self._grid:
+            gx, gy = np.meshgrid(np.arange(w, dtype=np.float32), np.arange(h, dtype=np.float32))
+            self._grid[(h, w)] = (gx, gy)
+        return self._grid[(h, w)]
+
+    def prepare(self, a: np.ndarray, b: np.ndarray):
+        af = a.astype(np.float32)
+        # Texture of the first frame: residuals are divided by it over the same pixels, so a
+        # hypothesis gains nothing from keeping only a blank stretch of wall in view.
+        tex = np.abs(cv2.Sobel(af, cv2.CV_32F, 1, 0, ksize=3)) + np.abs(cv2.Sobel(af, cv2.CV_32F, 0, 1, ksize=3))
+        return a, b, af, tex * 0.125
+
+    def errors(self, state, hyps: list[tuple[str, float]], refine: bool = True) -> np.ndarray:
+        """Residual of each hypothesis; `refine=False` skips the flow (a cheap coarse search)."""
+        a, b, af, tex = state
+        h, w = a.shape
+        gx, gy = self.grid(h, w)
+        cx, cy = (w - 1) / 2.0, (h - 1) / 2.0
+        out = np.full(len(hyps), np.nan, dtype=np.float64)
+        for i, (kind, p) in enumerate(hyps):
+            if kind == "shift":
+                mx, my = gx + np.float32(p * w), gy
+            else:
+                mx, my = (gx - cx) * np.float32(p) + cx, (gy - cy) * np.float32(p) + cy
+            valid = (mx >= 0) & (mx <= w - 1) & (my >= 0) & (my <= h - 1)
+            if valid.mean() < MIN_OVERLAP:
+                continue
+            # Replicated borders keep the flow from locking onto an artificial black edge.
+            bw = cv2.remap(b, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+            if not refine:
+                res = np.abs(bw.astype(np.float32) - af)[valid]
+                out[i] = float(res.mean() / (tex[valid].mean() + TEXTURE_FLOOR))
+                continue
+            f = self.backend.flow(a, bw)
+            fx, fy = gx + f[..., 0], gy + f[..., 1]
+            back = cv2.remap(bw, fx, fy, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+            ok = valid & (fx >= 0) & (fx <= w - 1) & (fy >= 0) & (fy <= h - 1)
+            # Where the pre-warp reached outside the frame, the pixel has no partner in b.
+            ok &= cv2.remap(valid.astype(np.uint8), fx, fy, cv2.INTER_NEAREST).astype(bool)
+            if ok.mean() < MIN_OVERLAP:
+                continue
+            res = np.abs(back.astype(np.float32) - af)[ok]
+            out[i] = float(res.mean() / (tex[ok].mean() + TEXTURE_FLOOR))
+        return out
+
+
+def _mad(a: np.ndarray, b: np.ndarray) -> float:
+    return float(cv2.absdiff(a, b).mean())
+
+
+def calibrate_turn_shift(scorer, states: list, e_forward: np.ndarray, width: int) -> dict[str, Any]:
+    """Estimate the turn shift c (fraction of width) from the pairs least explained by forward motion."""
+    order = np.argsort(-np.nan_to_num(e_forward, nan=-1.0))
+    cand = [int(i) for i in order[:CALIB_PAIRS] if np.isfinite(e_forward[i])]
+    lo, hi = CALIB_SHIFTS
+    step = 2.0 / width if width >= 40 else 1.0 / width  # two pixels: coarse pass, refined below
+    grid = np.arange(lo, hi + 1e-9, step)
+    votes: dict[int, float] = {}
+    voters: list[tuple[int, float]] = []
+    for i in cand:
+        hyps = [("shift", s) for s in grid] + [("shift", -s) for s in grid]
+        # Coarse pass without flow: a pure shift already lines up a turn pair near the right c.
+        e = scorer.errors(states[i], hyps, refine=False)
+        if not np.isfinite(e).any():
+            continue
+        k = int(np.nanargmin(e))
+        e_k = scorer.errors(states[i], [hyps[k]])[0]
+        if not np.isfinite(e_k):
+            continue
+        gain = (e_forward[i] - e_k) / max(e_forward[i], 1e-6)
+        if gain <= 0.1:  # not clearly a turn: it should not pull c towards forward-motion noise
+            continue
+        votes[k % len(grid)] = votes.get(k % len(grid), 0.0) + gain
+        voters.append((i, gain))
+    total = float(sum(votes.values()))
+    if total < MIN_VOTES:
+        return {"turn_shift": None, "votes": total, "voters": len(voters)}
+    # Weighted mode with its two neighbours (a turn's shift can fall between grid points).
+    weights = np.array([votes.get(j, 0.0) for j in range(len(grid))])
+    smooth = np.convolve(weights, [1.0, 1.0, 1.0], mode="same")
+    j = int(smooth.argmax())
+    sel = slice(max(j - 1, 0), j + 2)
+    c = float((grid[sel] * weights[sel]).sum() / max(weights[sel].sum(), 1e-9))
+    # Refine to one pixel on the voters that agree with the mode.
+    agree = [i for i, _ in voters][:20]
+    fine = c + np.arange(-2, 3) / width
+    fine = fine[fine > 0]
+    if agree:
+        acc = np.zeros(len(fine))
+        for i in agree:
+            e = scorer.errors(states[i], [("shift", s) for s in fine] + [("shift", -s) for s in fine])
+            e = np.where(np.isfinite(e), e, np.inf)
+            acc += np.minimum(e[: len(fine)], e[len(fine):])
+        c = float(fine[int(acc.argmin())])
+    return {"turn_shift": round(c, 5), "votes": round(total, 3), "voters": len(voters)}
+
+
+def label_pairs(frames: list[np.ndarray], scorer, static_frames: list[np.ndarray] | None = None):
+    """Label every adjacent pair of grayscale frames; returns (actions, confidence, PairDetails).
+
+    `static_frames` (same length) are the small frames used for the no-motion test; by
+    default `frames` themselves.
+    """
+    n = len(frames) - 1
+    small = static_frames if static_frames is not None else frames
+    width = frames[0].shape[1]
+    static = np.array([_mad(small[t], small[t + 1]) < STATIC_MAD for t in range(n)], dtype=bool)
+    errors = np.full((n, 3), np.nan)
+    states: list = [None] * n
+    near = [("zoom", FORWARD_ZOOMS[0])]
+    far = [("zoom", z) for z in FORWARD_ZOOMS[1:]]
+    zoomed = np.zeros(n, dtype=bool)
+
+    def add_zooms(t: int) -> None:
+        # The stronger zooms only matter where forward motion is not already the best explanation.
+        if not zoomed[t]:
+            e = np.r_[errors[t, 0], scorer.errors(states[t], far)]
+            errors[t, 0] = np.nanmin(e) if np.isfinite(e).any() else np.nan
+            zoomed[t] = True
+
+    for t in range(n):
+        if static[t]:
+            continue
+        states[t] = scorer.prepare(frames[t], frames[t + 1])
+        errors[t, 0] = scorer.errors(states[t], near)[0]
+    # Candidates for calibration are chosen on the plain forward residual, then scored fully.
+    order = np.argsort(-np.nan_to_num(errors[:, 0], nan=-1.0))[:CALIB_PAIRS]
+    for t in order:
+        if states[t] is not None:
+            add_zooms(int(t))
+    e_fwd = np.where(zoomed, errors[:, 0], np.nan)
+    calib = calibrate_turn_shift(scorer, states, e_fwd, width)
+    c = calib["turn_shift"]
+    for t in range(n):
+        if static[t]:
+            continue
+        if c is not None:
+            errors[t, 1:] = scorer.errors(states[t], [("shift", c), ("shift", -c)])
+        if not np.isfinite(errors[t, 0]) or np.nanmin(errors[t]) < errors[t, 0]:
+            add_zooms(t)
+    actions, confidence, tau = decide(errors, static)
+    calib["temperature"] = round(tau, 4)
+    return actions, confidence, PairDetails(errors=errors, static=static, calibration=calib)
+
+
+HYPOTHESIS_ACTIONS = np.array([Action.MOVE_FORWARD, Action.TURN_LEFT, Action.TURN_RIGHT], dtype=np.int64)
+
+
+def decide(errors: np.ndarray, static: np.ndarray) -> tuple[np.ndarray, np.ndarray, float]:
+    """Pick the best-explaining hypothesis per pair; confidence = its softmax weight.
+
+    The softmax temperature is the video's own median best residual: a difference in residual
+    that is large compared with what the best hypothesis leaves is decisive, whatever the
+    contrast and texture of this particular video.
+    """
+    n = len(errors)
+    e = np.where(np.isfinite(errors), errors, np.inf)
+    best = e.min(axis=1)
+    moving = ~static & np.isfinite(best)
+    tau = float(np.median(best[moving])) * 0.5 if moving.any() else 1.0
+    tau = max(tau, 1e-3)
+    actions = np.full(n, int(Action.MOVE_FORWARD), dtype=np.int64)
+    confidence = np.ones(n, dtype=np.float32)
+    if moving.any():
+        z = -(e[moving] - best[moving, None]) / tau
+        p = np.exp(z)
+        p /= p.sum(axis=1, keepdims=True)
+        k = p.argmax(axis=1)
+        actions[moving] = HYPOTHESIS_ACTIONS[k]
+        confidence[moving] = p[np.arange(len(k)), k]
+    # Pairs no hypothesis could score (e.g. a blank frame) fall back to forward, the most
+    # common action and the safe one for training, with a confidence that says "unknown".
+    unknown = ~static & ~np.isfinite(best)
+    confidence[unknown] = 1.0 / 3.0
+    return actions, np.clip(confidence, 0.0, 1.0), tau
