@@ -142,7 +142,7 @@ def label_video(
     scorer = make_scorer(backend, **dict(backend_options or {}))
     is_match = isinstance(scorer, MatchScorer)
     if width is None:
-        width = MATCH_WIDTH if is_match else DEFAULT_WIDTH
+        width = MATCH_WIDTH if is_match else int(getattr(scorer.backend, "preferred_width", DEFAULT_WIDTH))
     t0 = time.perf_counter()
     widths = [width] if width == STATIC_WIDTH else [width, STATIC_WIDTH]
     outs, (h, w), label = load_frames(source, widths, decode_threads)

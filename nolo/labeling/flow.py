@@ -33,6 +33,8 @@ class FlowBackend:
     """Dense optical flow between two grayscale frames."""
 
     name = "base"
+    # Working width the labeler resizes frames to for this backend unless told otherwise.
+    preferred_width = 48
 
     def flow(self, prev: np.ndarray, next: np.ndarray) -> np.ndarray:  # noqa: A002 - mirrors the maths
         raise NotImplementedError
@@ -125,6 +127,7 @@ class RAFTBackend(FlowBackend):
     torchvision hub name such as "C_T_V2" (downloaded by torchvision when online)."""
 
     name = "raft"
+    preferred_width = 128  # RAFT needs >= 128 px; smaller frames are padded up to it anyway
 
     def __init__(self, model: str = "raft_small", weights: str | os.PathLike | None = None, iterations: int = 12,
                  device: str = "cpu"):
@@ -156,8 +159,9 @@ class RAFTBackend(FlowBackend):
         _check_pair(prev, next)
         torch = self._torch
         h, w = prev.shape
-        # RAFT works at 1/8 resolution: pad to a multiple of 8 (at least 64 so the correlation pyramid has 4 levels).
-        H, W = max(64, -(-h // 8) * 8), max(64, -(-w // 8) * 8)
+        # RAFT works at 1/8 resolution: pad to a multiple of 8, and to at least 128 px, below which
+        # its 4-level correlation pyramid has nothing left to sample.
+        H, W = max(128, -(-h // 8) * 8), max(128, -(-w // 8) * 8)
 
         def prep(img):
             t = torch.from_numpy(np.ascontiguousarray(img)).float().div(127.5).sub(1.0)

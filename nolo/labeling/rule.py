@@ -40,7 +40,9 @@ CALIB_SHIFTS = (0.08, 0.7)  # range of turn shifts searched, fraction of width (
 CALIB_PAIRS = 60  # pairs used to calibrate c
 MIN_VOTES = 2.0  # below this total vote weight the video is taken to contain no turns
 MIN_OVERLAP = 0.15
-TEXTURE_FLOOR = 1.0  # grey levels per pixel: keeps a blank frame's ratio finite  # a hypothesis leaving less of the frame comparable than this is not scored
+CENTRE_TOLERANCE = 0.05  # fraction of width: residual sideways flow at the centre a right hypothesis may leave
+TEXTURE_FLOOR = 1.0
+TEXTURE_WEIGHT = 2.0  # weight of the texture-conservation term against the normalised residual  # grey levels per pixel: keeps a blank frame's ratio finite  # a hypothesis leaving less of the frame comparable than this is not scored
 
 
 @dataclass
@@ -69,8 +71,7 @@ class DenseScorer:
         af = a.astype(np.float32)
         # Texture of the first frame: residuals are divided by it over the same pixels, so a
         # hypothesis gains nothing from keeping only a blank stretch of wall in view.
-        tex = np.abs(cv2.Sobel(af, cv2.CV_32F, 1, 0, ksize=3)) + np.abs(cv2.Sobel(af, cv2.CV_32F, 0, 1, ksize=3))
-        return a, b, af, tex * 0.125
+        return a, b, af, _texture(af)
 
     def errors(self, state, hyps: list[tuple[str, float]], refine: bool = True) -> np.ndarray:
         """Residual of each hypothesis; `refine=False` skips the flow (a cheap coarse search)."""
@@ -78,6 +79,7 @@ class DenseScorer:
         h, w = a.shape
         gx, gy = self.grid(h, w)
         cx, cy = (w - 1) / 2.0, (h - 1) / 2.0
+        c0, c1 = int(round(w * 0.375)), int(round(w * 0.625))
         out = np.full(len(hyps), np.nan, dtype=np.float64)
         for i, (kind, p) in enumerate(hyps):
             if kind == "shift":
@@ -102,8 +104,24 @@ class DenseScorer:
             if ok.mean() < MIN_OVERLAP:
                 continue
             res = np.abs(back.astype(np.float32) - af)[ok]
-            out[i] = float(res.mean() / (tex[ok].mean() + TEXTURE_FLOOR))
+            ta = tex[ok].mean()
+            e = res.mean() / (ta + TEXTURE_FLOOR)
+            # The residual is measured in the first frame only, so content that appears in the
+            # second frame (where the hypothesis says it should already have been visible) would
+            # go unpunished: compare how much texture each frame has over the shared view.
+            tb = _texture(bw.astype(np.float32))[ok].mean()
+            e += TEXTURE_WEIGHT * abs(tb - ta) / (ta + tb + 2 * TEXTURE_FLOOR)
+            # Under the right hypothesis the flow left over at the image centre is ~0 (a turn is
+            # a shift there, a forward step's focus of expansion is there). A wrong hypothesis
+            # that the flow patched up photometrically leaves a sideways shift: penalise it.
+            m = float(np.median(f[:, c0:c1, 0])) / w
+            out[i] = float(e * (1.0 + (m / CENTRE_TOLERANCE) ** 2))
         return out
+
+
+def _texture(img: np.ndarray) -> np.ndarray:
+    """Local contrast (grey levels per pixel): the mean absolute image gradient."""
+    return (np.abs(cv2.Sobel(img, cv2.CV_32F, 1, 0, ksize=3)) + np.abs(cv2.Sobel(img, cv2.CV_32F, 0, 1, ksize=3))) * 0.125
 
 
 def _mad(a: np.ndarray, b: np.ndarray) -> float:

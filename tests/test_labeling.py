@@ -1,0 +1,334 @@
+"""Pseudo action labeling: backends, the self-calibrated rule, the API, files and errors."""
+
+from __future__ import annotations
+
+import json
+import math
+import pickle
+
+import numpy as np
+import pytest
+from labeling_fixtures import F, L, R, SyntheticCamera, render_miniworld, synthetic_walk, texture
+
+from nolo.actions import Action
+from nolo.data.dataset import Dataset, SceneRecord, labels_path, read_labels
+from nolo.data.video import write_video
+from nolo.fileio import write_json, write_npz
+from nolo.labeling import (
+    DISBackend,
+    FarnebackBackend,
+    FlowBackend,
+    LabelingError,
+    MixedFrameSizeError,
+    RAFTBackend,
+    UnreadableVideoError,
+    VideoTooShortError,
+    get_backend,
+    label_dataset,
+    label_path,
+    label_scene,
+    label_video,
+    label_video_file,
+    register_backend,
+    video_labels_path,
+)
+from nolo.labeling.rule import DenseScorer
+
+
+@pytest.fixture(scope="module")
+def walk85():
+    return synthetic_walk(60, size=96, fov_deg=85.0, seed=0)
+
+
+@pytest.fixture(scope="module")
+def rendered():
+    frames, blocked = render_miniworld()
+    from labeling_fixtures import RENDERED_ACTIONS
+
+    return frames, np.array(RENDERED_ACTIONS), blocked
+
+
+# ----------------------------------------------------------------------------- flow backends
+
+
+def _shifted_pair(dx: int = 3, size: int = 64):
+    img = texture(256, seed=5)[:size + 16, :size + 16]
+    a = np.ascontiguousarray(img[8:8 + size, 8:8 + size])
+    b = np.ascontiguousarray(img[8:8 + size, 8 - dx:8 - dx + size])  # content moves right by dx
+    return a, b
+
+
+@pytest.mark.parametrize("backend", [DISBackend(), DISBackend(preset="fast"), FarnebackBackend()])
+def test_dense_backends_measure_a_known_shift(backend):
+    a, b = _shifted_pair(3)
+    flow = backend.flow(a, b)
+    assert flow.shape == (64, 64, 2) and flow.dtype == np.float32
+    inner = flow[8:-8, 8:-8]
+    assert abs(float(np.median(inner[..., 0])) - 3.0) < 0.5
+    assert abs(float(np.median(inner[..., 1]))) < 0.5
+
+
+def test_backend_registry_and_errors():
+    assert isinstance(get_backend("dis"), DISBackend)
+    assert isinstance(get_backend("farneback"), FarnebackBackend)
+    with pytest.raises(ValueError, match="unknown labeling backend"):
+        get_backend("nope")
+    with pytest.raises(ValueError, match="preset"):
+        DISBackend(preset="slowest")
+    with pytest.raises(ValueError, match="grayscale uint8"):
+        DISBackend().flow(np.zeros((8, 8, 3), np.uint8), np.zeros((8, 8, 3), np.uint8))
+
+
+def test_plugin_backend_is_used_by_label_video(walk85):
+    calls = []
+
+    class CountingDIS(FlowBackend):
+        name = "counting"
+
+        def __init__(self):
+            self.inner = DISBackend()
+
+        def flow(self, prev, next):  # noqa: A002
+            calls.append(prev.shape)
+            return self.inner.flow(prev, next)
+
+    register_backend("counting", CountingDIS)
+    frames, actions, _ = walk85
+    labels = label_video(frames, "counting")
+    assert calls and labels.info["backend"] == "counting" and labels.name == "counting"
+    assert np.mean(labels.actions == actions) >= 0.95
+
+
+@pytest.mark.parametrize("suffix", [".safetensors", ".pt"])
+def test_raft_loads_local_weights_file(tmp_path, suffix):
+    import torch
+    from torchvision.models.optical_flow import raft_small
+
+    torch.manual_seed(0)
+    net = raft_small(weights=None)
+    path = tmp_path / f"raft_small{suffix}"
+    state = {k: v.contiguous() for k, v in net.state_dict().items()}
+    if suffix == ".safetensors":
+        from safetensors.torch import save_file
+
+        save_file(state, str(path))
+    else:
+        torch.save(state, path)
+    backend = RAFTBackend("raft_small", weights=path, iterations=1)
+    loaded = backend.net.state_dict()
+    assert all(torch.equal(loaded[k], state[k]) for k in state)
+    a, b = _shifted_pair(2, size=64)
+    flow = backend.flow(a, b)
+    assert flow.shape == (64, 64, 2) and np.isfinite(flow).all()
+    assert backend.describe()["weights"] == path.name
+
+
+def test_raft_refuses_missing_or_unknown_weights(tmp_path):
+    with pytest.raises(ValueError, match="needs weights"):
+        RAFTBackend("raft_small")
+    with pytest.raises(ValueError, match="unknown raft_small weights"):
+        RAFTBackend("raft_small", weights="NOT_A_CHECKPOINT")
+    with pytest.raises(FileNotFoundError):
+        RAFTBackend("raft_small", weights=tmp_path / "missing.safetensors")
+    with pytest.raises(ValueError, match="unknown RAFT model"):
+        RAFTBackend("raft_huge", weights="C_T_V2")
+
+
+def test_torch_weights_are_loaded_without_unpickling_code(tmp_path):
+    import torch
+
+    from nolo.labeling.flow import load_state_dict
+
+    class Evil:
+        def __reduce__(self):
+            return (print, ("pickled code ran",))
+
+    path = tmp_path / "evil.pt"
+    torch.save({"x": Evil()}, path)
+    with pytest.raises(pickle.UnpicklingError):  # torch refuses the non-tensor global under weights_only
+        load_state_dict(path)
+
+
+# ----------------------------------------------------------------------------- the decision rule
+
+
+def test_sign_convention_left_turn_moves_content_right():
+    # A pure image shift to the right by a fifth of the width, between unrelated forward pairs.
+    cam = SyntheticCamera(96, 85.0, seed=2)
+    base = cam.frame()[..., 0]
+    frames = [base]
+    actions = []
+    for k in range(24):
+        if k % 3 == 2:
+            shift = 19 if k % 2 else -19
+            frames.append(np.roll(frames[-1], shift, axis=1))
+            actions.append(L if shift > 0 else R)
+        else:
+            cam.step(F)
+            cam.step(L) if k == 10 else None
+            frames.append(cam.frame()[..., 0])
+            actions.append(F if k != 10 else -1)
+    labels = label_video(np.stack(frames), "dis")
+    actions = np.array(actions)
+    turns = actions != F
+    known = actions >= 0
+    assert (labels.actions[turns & known] == actions[turns & known]).all()
+
+
+@pytest.mark.parametrize("fov,backend", [(55.0, "dis"), (85.0, "dis"), (110.0, "dis"), (85.0, "farneback")])
+def test_synthetic_walk_any_field_of_view(fov, backend):
+    frames, actions, blocked = synthetic_walk(60, size=96, fov_deg=fov, seed=0)
+    labels = label_video(frames, backend)
+    assert np.mean(labels.actions == actions) >= 0.95
+    # Blocked forward moves (identical frames) are MOVE_FORWARD with full confidence.
+    assert (labels.actions[blocked] == F).all() and (labels.confidence[blocked] == 1.0).all()
+    # The calibrated turn shift follows the (unknown to the labeler) field of view.
+    expected = 0.5 / math.tan(math.radians(fov) / 2) * math.tan(math.radians(30))
+    assert abs(labels.info["calibration"]["turn_shift"] - expected) < 0.25 * expected
+
+
+def test_matching_backend_on_synthetic_walk():
+    frames, actions, _ = synthetic_walk(60, size=160, fov_deg=85.0, seed=1)
+    labels = label_video(frames, "orb")
+    assert labels.info["backend"] == "matching" and labels.info["detector"] == "orb"
+    assert np.mean(labels.actions == actions) >= 0.85
+    assert labels.info["calibration"]["turn_shift"] is not None
+    # SIFT finds few keypoints on this smooth texture: it must still give well-formed labels.
+    sift = label_video(frames, "sift")
+    assert sift.info["detector"] == "sift" and sift.actions.shape == actions.shape
+    assert ((sift.confidence >= 0) & (sift.confidence <= 1)).all()
+
+
+def test_rendered_miniworld_turns_and_steps(rendered):
+    frames, actions, blocked = rendered
+    assert blocked.any() and (actions == L).any() and (actions == R).any()
+    for backend in ("dis", "farneback"):
+        labels = label_video(frames, backend)
+        assert np.mean(labels.actions == actions) >= 0.95, backend
+        assert (labels.actions[blocked] == F).all()
+    # Rendered left turns: scene content moves right (the convention the rule relies on).
+    scorer = DenseScorer(DISBackend())
+    t = int(np.flatnonzero(actions == L)[0])
+    import cv2
+
+    g = [cv2.resize(cv2.cvtColor(f, cv2.COLOR_RGB2GRAY), (48, 48), interpolation=cv2.INTER_AREA) for f in frames[t:t + 2]]
+    e = scorer.errors(scorer.prepare(g[0], g[1]), [("shift", 0.3), ("shift", -0.3)])
+    assert e[0] < e[1]
+
+
+def test_confidence_range_and_labels_independent_of_image_size(walk85):
+    frames, actions, _ = walk85
+    import cv2
+
+    big = np.stack([cv2.resize(f, (224, 224), interpolation=cv2.INTER_LINEAR) for f in frames])
+    small = label_video(frames)
+    large = label_video(big)
+    for lab in (small, large):
+        assert lab.actions.shape == (len(frames) - 1,) and lab.actions.dtype == np.int64
+        assert ((lab.confidence >= 0) & (lab.confidence <= 1)).all()
+        assert set(np.unique(lab.actions)) <= {F, L, R}
+    assert np.mean(small.actions == large.actions) >= 0.95
+    # Wrong labels should carry less confidence than right ones on average.
+    right = small.actions == actions
+    if (~right).any():
+        assert small.confidence[~right].mean() < small.confidence[right].mean()
+
+
+def test_video_without_turns_is_all_forward():
+    frames, actions, _ = synthetic_walk(60, size=96, fov_deg=85.0, seed=4)
+    forward_only = frames[: int(np.argmax(actions != F)) + 1]
+    labels = label_video(forward_only)
+    assert (labels.actions == F).all()
+
+
+# ----------------------------------------------------------------------------- files, scenes, errors
+
+
+def test_mp4_round_trip_and_user_video_file(tmp_path, walk85):
+    frames, actions, _ = walk85
+    video = tmp_path / "myvideo.mp4"
+    write_video(video, frames)
+    labels = label_video(video)
+    assert np.mean(labels.actions == actions) >= 0.95
+    out = label_video_file(video)
+    assert out == video_labels_path(video) == tmp_path / "myvideo.labels.json"
+    data = json.loads(out.read_text())  # plain readable JSON
+    assert data["actions"] == labels.actions.tolist() and data["info"]["source"] == str(video)
+    again = read_labels(out)
+    assert (again.actions == labels.actions).all() and np.allclose(again.confidence, labels.confidence, atol=1e-4)
+    summary = label_path(video)
+    assert summary["kind"] == "video" and summary["pairs"] == len(actions)
+
+
+def _fake_scene(root, scene_id, frames, actions):
+    d = root / scene_id
+    d.mkdir(parents=True)
+    write_video(d / "context.mp4", frames)
+    n = len(frames)
+    write_json(d / "meta.json", {"format_version": 1, "scene_id": scene_id, "family": "apartments", "split": "train",
+                                 "num_frames": n, "objects": []})
+    write_npz(d / "trajectory.npz", actions=np.asarray(actions), collisions=np.zeros(n - 1, bool),
+              poses=np.zeros((n, 3)), visible_pixels=np.zeros((n, 0)), distances=np.zeros((n, 0)))
+    write_json(d / "goals.json", [])
+    write_json(d / "episodes.json", {"random": [], "trajectory": []})
+    return d
+
+
+def test_scene_and_dataset_labeling_never_read_ground_truth(tmp_path, walk85, monkeypatch):
+    frames, actions, _ = walk85
+    frames, actions = frames[:41], actions[:40]
+    for sid in ("apartments-t01-l1", "apartments-t01-l2"):
+        _fake_scene(tmp_path, sid, frames, actions)
+
+    def no_ground_truth(self):
+        raise AssertionError("the labeler read ground truth")
+
+    monkeypatch.setattr(SceneRecord, "actions", property(no_ground_truth))
+    monkeypatch.setattr(SceneRecord, "collisions", property(no_ground_truth))
+    monkeypatch.setattr(SceneRecord, "poses", property(no_ground_truth))
+    monkeypatch.setattr(SceneRecord, "_trajectory", property(no_ground_truth))
+
+    summary = label_dataset(tmp_path, "dis", progress=False)
+    assert summary["labelled"] == ["apartments-t01-l1", "apartments-t01-l2"] and not summary["skipped"]
+    scene = Dataset(tmp_path).scene("apartments-t01-l1")
+    labels = scene.labels("dis")
+    assert np.mean(labels.actions == actions) >= 0.95
+    assert labels.info["scene_id"] == "apartments-t01-l1"
+
+    # Resumable: valid files are skipped; a damaged or truncated one is redone.
+    assert label_dataset(tmp_path, "dis", progress=False)["skipped"] == ["apartments-t01-l1", "apartments-t01-l2"]
+    labels_path(tmp_path / "apartments-t01-l2", "dis").write_text("{ not json")
+    data = json.loads(labels_path(tmp_path / "apartments-t01-l1", "dis").read_text())
+    data["actions"], data["confidence"] = data["actions"][:-1], data["confidence"][:-1]
+    labels_path(tmp_path / "apartments-t01-l1", "dis").write_text(json.dumps(data))
+    again = label_dataset(tmp_path, "dis", progress=False)
+    assert again["labelled"] == ["apartments-t01-l1", "apartments-t01-l2"]
+    assert label_path(tmp_path / "apartments-t01-l1")["kind"] == "scene"
+    # A second label set under another name sits beside the first.
+    label_scene(scene, "farneback")
+    assert scene.has_labels("farneback") and scene.has_labels("dis")
+
+
+def test_error_messages_name_the_file(tmp_path):
+    bad = tmp_path / "broken.mp4"
+    bad.write_bytes(b"this is not a video")
+    with pytest.raises(UnreadableVideoError, match="broken.mp4"):
+        label_video(bad)
+    with pytest.raises(UnreadableVideoError, match="missing.mp4"):
+        label_video(tmp_path / "missing.mp4")
+    one = tmp_path / "one_frame.mp4"
+    write_video(one, np.zeros((1, 64, 64, 3), np.uint8))
+    with pytest.raises(VideoTooShortError, match="one_frame.mp4"):
+        label_video(one)
+    with pytest.raises(VideoTooShortError):
+        label_video(np.zeros((1, 32, 32, 3), np.uint8))
+    with pytest.raises(MixedFrameSizeError, match="frame 1"):
+        label_video([np.zeros((32, 32, 3), np.uint8), np.zeros((40, 32, 3), np.uint8)])
+    for exc in (UnreadableVideoError, VideoTooShortError, MixedFrameSizeError):
+        assert issubclass(exc, LabelingError) and issubclass(exc, ValueError)
+    with pytest.raises(UnreadableVideoError, match="not a video file"):
+        label_path(tmp_path / "nothing-here")
+
+
+def test_action_codes_match_the_action_space():
+    assert (F, L, R) == (Action.MOVE_FORWARD, Action.TURN_LEFT, Action.TURN_RIGHT)
