@@ -106,24 +106,21 @@ def collector_rollout(sim, start: Pose, num_steps: int, cfg: CollectConfig, rng:
     """
     sim.set_pose(start)
     actions, collisions, poses = [], [], [tuple(start)]
-    turn_dir = Action.TURN_LEFT if rng.random() < 0.5 else Action.TURN_RIGHT
-    pending_turns = 0
-    n_collisions = 0
+    first_dir = Action.TURN_LEFT if rng.random() < 0.5 else Action.TURN_RIGHT
+    other_dir = Action.TURN_RIGHT if first_dir == Action.TURN_LEFT else Action.TURN_LEFT
+    turn_dir, pending_turns, n_collisions = first_dir, 0, 0
     while len(actions) < num_steps:
-        if pending_turns > 0:
-            action = turn_dir
-            pending_turns -= 1
-        else:
-            action = Action.MOVE_FORWARD
+        action = turn_dir if pending_turns > 0 else Action.MOVE_FORWARD
+        pending_turns = max(pending_turns - 1, 0)
         moved = sim.move(action)
         blocked = action == Action.MOVE_FORWARD and not moved
         actions.append(int(action))
         collisions.append(blocked)
         poses.append(tuple(sim.pose))
         if blocked:
+            # the first N collisions turn one way, the next N the other, and so on
+            turn_dir = first_dir if (n_collisions // cfg.flip_every) % 2 == 0 else other_dir
             n_collisions += 1
-            if n_collisions % cfg.flip_every == 0:
-                turn_dir = Action.TURN_RIGHT if turn_dir == Action.TURN_LEFT else Action.TURN_LEFT
             pending_turns = 1 + int(rng.choice(3, p=cfg.turn_probs))
     return np.array(actions, dtype=np.int8), np.array(collisions, dtype=bool), np.array(poses, dtype=np.float32)
 

@@ -7,6 +7,7 @@ from collections.abc import Iterable, Iterator
 from pathlib import Path
 
 import av
+import cv2
 import numpy as np
 
 
@@ -37,11 +38,17 @@ def write_video(path: str | os.PathLike, frames: Iterable[np.ndarray], fps: int 
                 stream = container.add_stream("libx264", rate=fps)
                 stream.width, stream.height = w, h
                 stream.pix_fmt = "yuv420p"
-                stream.options = {"crf": str(crf), "preset": "veryfast"}
+                # one encoder thread: x264's frame threads make the output depend on timing, and
+                # collection already runs one process per core
+                stream.thread_count = 1
+                stream.options = {"crf": str(crf), "preset": "veryfast", "x264-params": "threads=1:lookahead-threads=1"}
                 size = (h, w)
             elif frame.shape[:2] != size:
                 raise VideoError(f"frame {count} has size {frame.shape[1]}x{frame.shape[0]}, expected {size[1]}x{size[0]}")
-            for packet in stream.encode(av.VideoFrame.from_ndarray(frame, format="rgb24")):
+            # convert to YUV 4:2:0 ourselves: FFmpeg's swscale picks SIMD paths by buffer
+            # alignment, which makes the same frames encode to different files run to run
+            yuv = cv2.cvtColor(frame, cv2.COLOR_RGB2YUV_I420)
+            for packet in stream.encode(av.VideoFrame.from_ndarray(yuv, format="yuv420p")):
                 container.mux(packet)
             count += 1
         if stream is None:

@@ -26,6 +26,13 @@ from nolo.simulator.scenes import DOOR_HEIGHT, WALL_HEIGHT, SceneSpec, miniworld
 os.environ.setdefault("PYGLET_HEADLESS", "1")
 os.environ.setdefault("LP_NUM_THREADS", "1")  # one llvmpipe thread per process; parallelism is over scenes
 
+try:
+    # Triton (pulled in by torch) bundles its own LLVM; loaded after Mesa's llvmpipe has
+    # loaded LLVM, it crashes the process. Loaded first, both work.
+    import triton  # noqa: E402, F401
+except ImportError:
+    pass
+
 import pyglet  # noqa: E402
 
 pyglet.options["headless"] = True

@@ -10,9 +10,10 @@ Definitions used everywhere in nolo:
 * success region of an object = the free poses whose distance to it is <= success_distance
   (1.0 m). Success itself also requires the object to be visible (see SimulatorConfig).
 * geodesic distance = length of the shortest collision-free path of the agent's centre,
-  on an occupancy grid of free space inflated by the agent radius (cells of `cell` metres,
-  8-connected, diagonal steps cost sqrt 2), found with scikit-image's minimum-cost-path
-  routine (`skimage.graph.MCP_Geometric`).
+  on an occupancy grid of free space inflated by the agent radius (cells of `cell` metres),
+  found with SciPy's multi-source Dijkstra (`scipy.sparse.csgraph.dijkstra`). Moves go to
+  the 16 neighbours (including knight moves, whose two side cells must be free too), which
+  keeps the grid's length error under 3 % in any direction (8 neighbours: up to 8 %).
 """
 
 from __future__ import annotations
@@ -22,7 +23,8 @@ from functools import cached_property
 
 import numpy as np
 from scipy import ndimage
-from skimage.graph import MCP_Geometric
+from scipy.sparse import coo_matrix
+from scipy.sparse.csgraph import dijkstra
 
 from nolo.simulator.protocol import Pose
 from nolo.simulator.scenes import SceneSpec
@@ -93,6 +95,12 @@ def segments_cross(p, q, segs: np.ndarray) -> np.ndarray:
     d3, d4 = cross(p, q, a), cross(p, q, b)
     hit = (d1 * d2 < 0) & (d3 * d4 < 0)
     return hit.any(axis=1)
+
+
+# the 16-neighbourhood: steps (dr, dc) with max(|dr|, |dc|) <= 2 that are not multiples of shorter ones
+_OFFSETS = np.array(
+    [(dr, dc) for dr in range(-2, 3) for dc in range(-2, 3) if (dr or dc) and math.gcd(abs(dr), abs(dc)) == 1]
+)
 
 
 class NavigationGrid:
@@ -170,17 +178,43 @@ class NavigationGrid:
         X, Z = self.cell_centres
         return self.navigable & (surface_distance(self.spec.objects[object_id], X, Z) <= self.success_distance)
 
+    @cached_property
+    def graph(self):
+        """Sparse graph over navigable cells, 16-neighbour moves weighted by their length in metres."""
+        free = self.navigable
+        H, W = self.shape
+        index = np.full(self.shape, -1, dtype=np.int64)
+        index[free] = np.arange(int(free.sum()))
+        rows, cols, weights = [], [], []
+        for dr, dc in _OFFSETS:
+            if (dr, dc) < (0, 0):
+                continue  # each undirected edge once
+            r0, r1 = max(0, -dr), min(H, H - dr)
+            c0, c1 = max(0, -dc), min(W, W - dc)
+            ok = free[r0:r1, c0:c1] & free[r0 + dr : r1 + dr, c0 + dc : c1 + dc]
+            if abs(dr) == 2 or abs(dc) == 2:  # knight move: the two cells it passes between must be free
+                hr, hc = (dr // 2, dc) if abs(dr) == 2 else (dr, dc // 2)
+                mr, mc = (dr // 2, 0) if abs(dr) == 2 else (0, dc // 2)
+                ok &= free[r0 + hr : r1 + hr, c0 + hc : c1 + hc] & free[r0 + mr : r1 + mr, c0 + mc : c1 + mc]
+            a = index[r0:r1, c0:c1][ok]
+            b = index[r0 + dr : r1 + dr, c0 + dc : c1 + dc][ok]
+            rows.append(a)
+            cols.append(b)
+            weights.append(np.full(len(a), math.hypot(dr, dc) * self.cell))
+        n = int(free.sum())
+        g = coo_matrix((np.concatenate(weights), (np.concatenate(rows), np.concatenate(cols))), shape=(n, n)).tocsr()
+        return g, index
+
     def distance_field(self, object_id: int) -> np.ndarray:
         """Geodesic distance (metres) from every cell to the object's success region (inf: unreachable)."""
         if object_id not in self._fields:
             goal = self.success_region(object_id)
-            if not goal.any():
-                self._fields[object_id] = np.full(self.shape, np.inf)
-            else:
-                costs = np.where(self.navigable, 1.0, np.inf)
-                mcp = MCP_Geometric(costs, fully_connected=True)
-                cum, _ = mcp.find_costs(starts=np.argwhere(goal))
-                self._fields[object_id] = np.where(self.navigable, cum * self.cell, np.inf)
+            field = np.full(self.shape, np.inf)
+            if goal.any():
+                g, index = self.graph
+                dist = dijkstra(g, directed=False, indices=index[goal], min_only=True)
+                field[self.navigable] = dist
+            self._fields[object_id] = field
         return self._fields[object_id]
 
     def geodesic_distance(self, x: float, z: float, object_id: int) -> float:
@@ -201,7 +235,7 @@ class NavigationGrid:
         if not (0 <= r < self.shape[0] and 0 <= c < self.shape[1]) or not np.isfinite(field[r, c]):
             return np.zeros((0, 2))
         path = [(r, c)]
-        offsets = [(dr, dc) for dr in (-1, 0, 1) for dc in (-1, 0, 1) if dr or dc]
+        offsets = _OFFSETS.tolist()
         while field[path[-1]] > 0:
             pr, pc = path[-1]
             best = min(
