@@ -14,6 +14,8 @@ from typing import Any
 import cv2
 import numpy as np
 
+from nolo.labeling.rule import hypothesis_map
+
 MATCHERS = ("orb", "sift")
 MIN_MATCHES = 6  # fewer matches than this carry no usable evidence
 RESIDUAL_CAP = 0.1  # fraction of width: one wrong match cannot outweigh many right ones
@@ -80,7 +82,6 @@ class MatchScorer:
         out = np.full(len(hyps), np.nan)
         if len(xa) < MIN_MATCHES:
             return out
-        cx, cy = (w - 1) / 2.0, (h - 1) / 2.0
         for i, (kind, p) in enumerate(hyps):
             if kind == "shift":
                 # Unlike dense flow there is no residual flow to absorb a slightly-off calibrated
@@ -89,8 +90,9 @@ class MatchScorer:
                 s = float(np.clip(dx, p - 0.25 * abs(p), p + 0.25 * abs(p))) if refine else p
                 pred = xa + np.float32([s * w, 0.0])
             else:
-                pred = (xa - np.float32([cx, cy])) * np.float32(p) + np.float32([cx, cy])
-            inside = (pred[:, 0] >= 0) & (pred[:, 0] <= w - 1)
+                px, py = hypothesis_map(kind, p, xa[:, 0], xa[:, 1], w, h)
+                pred = np.stack([px, py], axis=1)
+            inside = np.isfinite(pred).all(axis=1) & (pred[:, 0] >= 0) & (pred[:, 0] <= w - 1)
             if inside.sum() < MIN_MATCHES:
                 continue
             d = np.linalg.norm(pred[inside] - xb[inside], axis=1) / w

@@ -23,6 +23,7 @@ and are labelled MOVE_FORWARD with confidence 1.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -37,7 +38,11 @@ FORWARD_ZOOMS = (1.0, 1.3, 1.7)
 # 0.25 m step or turn changes the frame by several grey levels on average.
 STATIC_MAD = 1.0
 CALIB_SHIFTS = (0.08, 0.7)  # range of turn shifts searched, fraction of width (a 30 deg turn: ~0.2-0.65)
-CALIB_PAIRS = 60  # pairs used to calibrate c
+CALIB_PAIRS = 60
+# Horizontal fields of view tried for the exact turn model (degrees); a phone's main camera is ~65-75.
+YAW_FOVS = (50.0, 65.0, 80.0, 95.0, 110.0)
+YAW_PITCHES = (0.0, -10.0, -20.0, -30.0)  # camera pitch (degrees, negative = looking down) tried with them
+YAW_VOTERS = 12  # voters used to pick the turn model (each candidate costs two flows per voter)  # pairs used to calibrate c
 MIN_VOTES = 2.0  # below this total vote weight the video is taken to contain no turns
 MIN_OVERLAP = 0.15
 CENTRE_TOLERANCE = 0.05  # fraction of width: residual sideways flow at the centre a right hypothesis may leave
@@ -78,15 +83,12 @@ class DenseScorer:
         a, b, af, tex = state
         h, w = a.shape
         gx, gy = self.grid(h, w)
-        cx, cy = (w - 1) / 2.0, (h - 1) / 2.0
         c0, c1 = int(round(w * 0.375)), int(round(w * 0.625))
         out = np.full(len(hyps), np.nan, dtype=np.float64)
         for i, (kind, p) in enumerate(hyps):
-            if kind == "shift":
-                mx, my = gx + np.float32(p * w), gy
-            else:
-                mx, my = (gx - cx) * np.float32(p) + cx, (gy - cy) * np.float32(p) + cy
-            valid = (mx >= 0) & (mx <= w - 1) & (my >= 0) & (my <= h - 1)
+            mx, my = hypothesis_map(kind, p, gx, gy, w, h)
+            valid = (mx >= 0) & (mx <= w - 1) & (my >= 0) & (my <= h - 1)  # nan compares False
+            mx, my = np.nan_to_num(mx, nan=-1.0), np.nan_to_num(my, nan=-1.0)
             if valid.mean() < MIN_OVERLAP:
                 continue
             # Replicated borders keep the flow from locking onto an artificial black edge.
@@ -117,6 +119,48 @@ class DenseScorer:
             m = float(np.median(f[:, c0:c1, 0])) / w
             out[i] = float(e * (1.0 + (m / CENTRE_TOLERANCE) ** 2))
         return out
+
+
+def hypothesis_map(kind: str, p, x: np.ndarray, y: np.ndarray, w: int, h: int) -> tuple[np.ndarray, np.ndarray]:
+    """Where each point (x, y) of the first frame should appear in the second under a hypothesis.
+
+    ("zoom", z): forward step, expansion by z about the centre. ("shift", c): turn, image shift
+    by c * width. ("yaw", (c, f, pitch)): turn, the exact rotation about the vertical of a
+    pinhole camera with focal length f * width pitched by `pitch` radians (negative = down), by
+    the angle that moves the image centre by c * width (content at the edges moves further than
+    at the centre, and along curves when the camera looks down, as it does for a real turn).
+    """
+    cx, cy = (w - 1) / 2.0, (h - 1) / 2.0
+    if kind == "shift":
+        return x + np.float32(p * w), y
+    if kind == "zoom":
+        return (x - cx) * np.float32(p) + cx, (y - cy) * np.float32(p) + cy
+    if kind == "yaw":
+        c, fr, pitch = p if len(p) == 3 else (*p, 0.0)
+        f = fr * w
+        th = _yaw_angle(c, fr, pitch)
+        # sp is the sine of the downward angle (pitch is negative looking down).
+        cp, sp, ct, st = math.cos(pitch), math.sin(-pitch), math.cos(th), math.sin(th)
+        xc, yc = x - cx, y - cy
+        # Camera ray -> level frame (undo the downward pitch) -> yaw -> back -> project.
+        X, Y, Z = xc, yc * cp + f * sp, -yc * sp + f * cp
+        X, Z = X * ct + Z * st, -X * st + Z * ct
+        yc2, zc2 = Y * cp - Z * sp, Y * sp + Z * cp
+        zc2 = np.where(zc2 > 1e-3 * f, zc2, np.nan).astype(np.float32)  # behind the camera: no partner
+        return (f * X / zc2 + cx).astype(np.float32), (f * yc2 / zc2 + cy).astype(np.float32)
+    raise ValueError(f"unknown motion hypothesis {kind!r}")
+
+
+def _yaw_angle(c: float, fr: float, pitch: float) -> float:
+    """The yaw that moves the image centre by c (fraction of width) for focal fr and the pitch."""
+    cp2, sp2 = math.cos(pitch) ** 2, math.sin(pitch) ** 2
+    target = abs(c)
+    lo, hi = 0.0, math.radians(89.0)
+    for _ in range(40):  # the centre's displacement grows monotonically with the angle
+        mid = (lo + hi) / 2
+        disp = fr * math.cos(pitch) * math.sin(mid) / (sp2 + cp2 * math.cos(mid))
+        lo, hi = (mid, hi) if disp < target else (lo, mid)
+    return math.copysign((lo + hi) / 2, c)
 
 
 def _texture(img: np.ndarray) -> np.ndarray:
@@ -172,7 +216,37 @@ def calibrate_turn_shift(scorer, states: list, e_forward: np.ndarray, width: int
             e = np.where(np.isfinite(e), e, np.inf)
             acc += np.minimum(e[: len(fine)], e[len(fine):])
         c = float(fine[int(acc.argmin())])
-    return {"turn_shift": round(c, 5), "votes": round(total, 3), "voters": len(voters)}
+        best_shift = float(acc.min())
+    out = {"turn_shift": round(c, 5), "votes": round(total, 3), "voters": len(voters), "turn_model": "shift"}
+    if agree:
+        # The turn's image motion is not a pure shift: it grows towards the edges by an amount
+        # set by the focal length. Pick the focal length (as a field of view) that explains the
+        # same voters best; "shift" (infinite focal length) stays if nothing beats it.
+        best = (best_shift, None, 0.0)
+        for fov in YAW_FOVS:
+            fr = 0.5 / math.tan(math.radians(fov) / 2)
+            for pitch in YAW_PITCHES:
+                acc = 0.0
+                for i in agree[:YAW_VOTERS]:
+                    hyp = (c, fr, math.radians(pitch))
+                    e = scorer.errors(states[i], [("yaw", hyp), ("yaw", (-c, fr, math.radians(pitch)))])
+                    e = np.where(np.isfinite(e), e, np.inf)
+                    acc += float(e.min())
+                if acc < best[0] * len(agree[:YAW_VOTERS]) / len(agree):
+                    best = (acc * len(agree) / len(agree[:YAW_VOTERS]), fov, pitch)
+        if best[1] is not None:
+            out.update(turn_model="yaw", horizontal_fov=float(best[1]), pitch=float(best[2]),
+                       focal=round(0.5 / math.tan(math.radians(best[1]) / 2), 5))
+    return out
+
+
+def turn_hypotheses(calib: dict[str, Any]) -> list[tuple[str, Any]]:
+    """The calibrated (left, right) turn hypotheses of a video."""
+    c = calib["turn_shift"]
+    if calib.get("turn_model") == "yaw":
+        pitch = math.radians(calib.get("pitch", 0.0))
+        return [("yaw", (c, calib["focal"], pitch)), ("yaw", (-c, calib["focal"], pitch))]
+    return [("shift", c), ("shift", -c)]
 
 
 def label_pairs(frames: list[np.ndarray], scorer, static_frames: list[np.ndarray] | None = None):
@@ -210,12 +284,12 @@ def label_pairs(frames: list[np.ndarray], scorer, static_frames: list[np.ndarray
             add_zooms(int(t))
     e_fwd = np.where(zoomed, errors[:, 0], np.nan)
     calib = calibrate_turn_shift(scorer, states, e_fwd, width)
-    c = calib["turn_shift"]
+    turns = turn_hypotheses(calib) if calib["turn_shift"] is not None else None
     for t in range(n):
         if static[t]:
             continue
-        if c is not None:
-            errors[t, 1:] = scorer.errors(states[t], [("shift", c), ("shift", -c)])
+        if turns is not None:
+            errors[t, 1:] = scorer.errors(states[t], turns)
         if not np.isfinite(errors[t, 0]) or np.nanmin(errors[t]) < errors[t, 0]:
             add_zooms(t)
     actions, confidence, tau = decide(errors, static)
