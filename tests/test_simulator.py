@@ -131,3 +131,20 @@ def test_config_validation():
         SimulatorConfig(resolution=32)
     with pytest.raises(ValueError, match="even"):
         SimulatorConfig(resolution=101)
+
+
+def test_view_cone_cull_never_loses_a_visible_object(sim):
+    rng = np.random.default_rng(5)
+    for fam, topo in (("apartments", 7), ("buildings", 5)):
+        sim.load_scene(generate_scene(fam, topo, 1))
+        every = np.arange(len(sim.spec.targets))
+        culled = sim._maybe_in_view
+        for _ in range(25):
+            sim.set_pose(sim.nav.sample_pose(rng))
+            fast = sim.observe().visible_pixels
+            sim._maybe_in_view = lambda every=every: every
+            try:
+                exact = sim.observe().visible_pixels
+            finally:
+                sim._maybe_in_view = culled
+            assert np.array_equal(fast, exact)

@@ -187,6 +187,10 @@ class MiniWorldSimulator:
         self._env.spec = spec
         self._env.reset()
         self.nav = NavigationGrid(spec, self.config.agent_radius, self.config.success_distance)
+        # (x, z, half extent) of each target, for the view-cone cull
+        self._target_xz = np.array(
+            [(o.x, o.z, o.size / 2 if o.kind == "frame" else o.radius) for o in spec.targets], dtype=np.float64
+        ).reshape(-1, 3)
 
     @property
     def targets(self):
@@ -275,6 +279,22 @@ class MiniWorldSimulator:
         if self.spec is None:
             raise RuntimeError("no scene loaded: call load_scene(spec) first")
 
+    def _maybe_in_view(self) -> np.ndarray:
+        """Targets that may be inside the horizontal field of view; the others cannot be visible.
+
+        A conservative cull: an object is skipped only when its whole footprint (or painting
+        width) plus a margin lies outside the view cone, so no visible pixel is ever lost.
+        """
+        t = self._target_xz
+        pose = self.pose
+        dx, dz = t[:, 0] - pose.x, t[:, 1] - pose.z
+        dist = np.hypot(dx, dz)
+        off = np.abs((np.arctan2(-dz, dx) - pose.heading + np.pi) % (2 * np.pi) - np.pi)
+        # frames are square, so the horizontal FOV equals the vertical one
+        half_fov = math.radians(self.config.fov_y) / 2
+        spread = np.arctan2(t[:, 2] + 0.3, np.maximum(dist, 1e-6))
+        return np.nonzero((off <= half_fov + spread) | (dist < t[:, 2] + 0.6))[0]
+
     def _render_with_visibility(self) -> tuple[np.ndarray, np.ndarray]:
         env = self._env
         fb = env.obs_fb
@@ -301,19 +321,20 @@ class MiniWorldSimulator:
 
         # occlusion queries: redraw each target against the finished depth buffer
         targets = env.target_entities
+        in_view = self._maybe_in_view()
         gl.glColorMask(gl.GL_FALSE, gl.GL_FALSE, gl.GL_FALSE, gl.GL_FALSE)
         gl.glDepthMask(gl.GL_FALSE)
         gl.glDepthFunc(gl.GL_LEQUAL)
-        for i, ent in enumerate(targets):
+        for i in in_view:
             gl.glBeginQuery(gl.GL_SAMPLES_PASSED, self._queries[i])
-            ent.render()
+            targets[i].render()
             gl.glEndQuery(gl.GL_SAMPLES_PASSED)
         gl.glDepthFunc(gl.GL_LESS)
         gl.glDepthMask(gl.GL_TRUE)
         gl.glColorMask(gl.GL_TRUE, gl.GL_TRUE, gl.GL_TRUE, gl.GL_TRUE)
         visible = np.zeros(len(targets), dtype=np.int32)
         result = gl.GLuint(0)
-        for i in range(len(targets)):
+        for i in in_view:
             gl.glGetQueryObjectuiv(self._queries[i], gl.GL_QUERY_RESULT, byref(result))
             visible[i] = result.value
         visible = (visible + self._samples_per_pixel // 2) // self._samples_per_pixel
