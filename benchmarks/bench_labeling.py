@@ -130,14 +130,15 @@ def main(argv: list[str] | None = None) -> int:
     for backend in args.backends:
         for size in args.sizes:
             preds, truths, accs = [], [], []
-            pairs, seconds = 0, 0.0
+            pairs, seconds, cpu = 0, 0.0, 0.0
             for s in scenes:
-                t0 = time.perf_counter()
                 source = s.video if size == 0 else resized_frames(s.video, size)
-                if size != 0:
-                    t0 = time.perf_counter()  # resizing is benchmark set-up, not labeling
+                # Resizing is benchmark set-up, not labeling. CPU time (one thread) is the fair
+                # single-core measure on a shared machine; wall time is printed beside it.
+                t0, c0 = time.perf_counter(), time.process_time()
                 labels = label_video(source, backend, width=args.width, decode_threads=1)
                 seconds += time.perf_counter() - t0
+                cpu += time.process_time() - c0
                 pairs += len(labels.actions)
                 if len(labels.actions) != len(s.actions):
                     print(f"{s.scene_id}: {len(labels.actions)} labels for {len(s.actions)} actions", file=sys.stderr)
@@ -151,12 +152,13 @@ def main(argv: list[str] | None = None) -> int:
             confs[key] = confusion(gt, pr)
             worst = int(np.argmin(accs))
             rows.append((backend, "stored" if size == 0 else f"{size} px", np.mean(gt == pr), min(accs),
-                         scenes[worst].scene_id, pairs / seconds, "incl. decoding" if size == 0 else "frames in memory"))
+                         scenes[worst].scene_id, pairs / cpu, pairs / seconds,
+                         "incl. decoding" if size == 0 else "frames in memory"))
 
-    print("| backend | input | accuracy | worst scene | worst scene id | pairs/s (1 core) | timing |")
-    print("|---|---|---|---|---|---|---|")
-    for b, size, acc, worst, wid, pps, note in rows:
-        print(f"| {b} | {size} | {100 * acc:.2f} % | {100 * worst:.2f} % | {wid} | {pps:.0f} | {note} |")
+    print("| backend | input | accuracy | worst scene | worst scene id | pairs per CPU-s (1 thread) | pairs/s wall | timing |")
+    print("|---|---|---|---|---|---|---|---|")
+    for b, size, acc, worst, wid, pps, wall, note in rows:
+        print(f"| {b} | {size} | {100 * acc:.2f} % | {100 * worst:.2f} % | {wid} | {pps:.0f} | {wall:.0f} | {note} |")
     print("\nConfusion matrices (rows: true action, columns: label):\n")
     for (b, size), m in confs.items():
         print(f"**{b}, {'stored' if size == 0 else f'{size} px'}**\n")

@@ -65,12 +65,27 @@ class DenseScorer:
     def __init__(self, backend):
         self.backend = backend
         self._grid: dict[tuple[int, int], tuple[np.ndarray, np.ndarray]] = {}
+        self._map_cache: dict[tuple, tuple] = {}
 
     def grid(self, h: int, w: int):
         if (h, w) not in self._grid:
             gx, gy = np.meshgrid(np.arange(w, dtype=np.float32), np.arange(h, dtype=np.float32))
             self._grid[(h, w)] = (gx, gy)
         return self._grid[(h, w)]
+
+    def _maps(self, kind: str, p, h: int, w: int):
+        # The same few hypotheses are applied to every pair of a video: build their maps once.
+        key = (kind, p, h, w)
+        hit = self._map_cache.get(key)
+        if hit is None:
+            gx, gy = self.grid(h, w)
+            mx, my = hypothesis_map(kind, p, gx, gy, w, h)
+            valid = (mx >= 0) & (mx <= w - 1) & (my >= 0) & (my <= h - 1)  # nan compares False
+            mx, my = np.nan_to_num(mx, nan=-1.0), np.nan_to_num(my, nan=-1.0)
+            if len(self._map_cache) > 512:  # calibration grids come and go
+                self._map_cache.clear()
+            hit = self._map_cache[key] = (mx, my, valid, float(valid.mean()))
+        return hit
 
     def prepare(self, a: np.ndarray, b: np.ndarray):
         af = a.astype(np.float32)
@@ -86,10 +101,8 @@ class DenseScorer:
         c0, c1 = int(round(w * 0.375)), int(round(w * 0.625))
         out = np.full(len(hyps), np.nan, dtype=np.float64)
         for i, (kind, p) in enumerate(hyps):
-            mx, my = hypothesis_map(kind, p, gx, gy, w, h)
-            valid = (mx >= 0) & (mx <= w - 1) & (my >= 0) & (my <= h - 1)  # nan compares False
-            mx, my = np.nan_to_num(mx, nan=-1.0), np.nan_to_num(my, nan=-1.0)
-            if valid.mean() < MIN_OVERLAP:
+            mx, my, valid, overlap = self._maps(kind, p, h, w)
+            if overlap < MIN_OVERLAP:
                 continue
             # Replicated borders keep the flow from locking onto an artificial black edge.
             bw = cv2.remap(b, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
