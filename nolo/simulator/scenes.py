@@ -191,7 +191,7 @@ TARGET_CATEGORIES: tuple[tuple[str, str, str, float], ...] = (
 
 PALETTES = {
     "apartments": {
-        "wall": ("drywall", "stucco", "wood_planks", "white", "marble"),
+        "wall": ("drywall", "stucco", "wood_planks", "wood", "marble"),
         "floor": ("wood", "wood_planks", "floor_tiles_white", "marble", "cardboard"),
         "ceil": ("ceiling_tiles",),
         "furniture": (("office_desk", "mesh", "office_desk", 0.8), ("cabinet", "box", "grey", 0.8)),
