@@ -361,6 +361,8 @@ class VNBert(nn.Module):
         self.null_memory = nn.Parameter(torch.zeros(1, 1, H)) if not cfg.use_context else None
         self.sa_layers = nn.ModuleList(SelfAttentionLayer(cfg) for _ in range(cfg.n_sa_layers))
         self.sa_ln = nn.LayerNorm(H)
+        # frozen goal features come at the scale of whichever encoder made them: normalise first
+        self.goal_norm = nn.LayerNorm(cfg.goal_dim)
         self.candidate_proj = nn.Sequential(
             nn.Linear(cfg.goal_dim + cfg.visual_dim + cfg.action_dim, H), nn.LayerNorm(H)
         )
@@ -390,7 +392,9 @@ class VNBert(nn.Module):
             nn.init.normal_(m.weight, std=0.02)
             if m.bias is not None:
                 nn.init.zeros_(m.bias)
-        elif isinstance(m, nn.Embedding):
+        elif isinstance(m, nn.Embedding) and m is not self.action_embed:
+            # (the action embedding keeps PyTorch's N(0, 1): the 9 candidate tokens differ only by
+            # it, and at 0.02 they start out identical and the policy logits with them)
             nn.init.normal_(m.weight, std=0.02)
 
     def train(self, mode: bool = True) -> VNBert:
@@ -445,6 +449,7 @@ class VNBert(nn.Module):
         B = state.shape[0]
         A = self.cfg.num_actions
         act = self.action_embed(self.candidate_ids).unsqueeze(0).expand(B, A, -1)
+        goal = self.goal_norm(goal)
         cand_in = torch.cat([goal.unsqueeze(1).expand(B, A, -1), obs_visual.unsqueeze(1).expand(B, A, -1), act], -1)
         x = torch.cat([state.unsqueeze(1), self.candidate_proj(cand_in)], 1)
         n = len(self.ca_layers)

@@ -99,7 +99,9 @@ class TrainConfig:
 
     @classmethod
     def cpu(cls, **overrides: Any) -> TrainConfig:
-        base = dict(steps=3000, batch_size=8, scenes_per_batch=2, num_threads=2, checkpoint_every=250)
+        # One thread: on a shared 2-core machine two OpenMP threads per process were measured up
+        # to 25x slower than one (spin-waiting on a busy core); use 2 on an idle machine.
+        base = dict(steps=1500, batch_size=8, scenes_per_batch=2, num_threads=1, checkpoint_every=250)
         base.update(overrides)
         return cls(**base)
 
