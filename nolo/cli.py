@@ -66,6 +66,43 @@ def collect(
 
 
 @app.command()
+def label(
+    path: Path = typer.Argument(..., help="A dataset folder, one scene folder, or any video file."),
+    backend: str = typer.Option("dis", help="dis, farneback, raft_small, raft_large, orb or sift."),
+    overwrite: bool = typer.Option(False, help="Relabel scenes that already have valid labels."),
+) -> None:
+    """Label pseudo actions between adjacent frames from the pixels alone (resumable)."""
+    from nolo.data.dataset import DatasetError
+    from nolo.labeling.api import LabelingError, label_path
+
+    try:
+        summary = label_path(path, backend, overwrite=overwrite)
+    except (LabelingError, DatasetError, ValueError) as exc:
+        _fail(str(exc))
+    kind = summary.pop("kind")
+    details = ", ".join(f"{k}={v}" for k, v in summary.items() if k not in ("scenes",))
+    typer.echo(f"labelled {kind} {path}: {details}")
+
+
+@app.command(context_settings={"allow_extra_args": True, "ignore_unknown_options": False})
+def train(
+    ctx: typer.Context,
+    data: Path = typer.Option(..., "--data", "-d", help="Dataset folder (collected and labelled)."),
+    run: Path = typer.Option(..., "--run", "-r", help="Run folder: checkpoints, config, logs (resumed if it exists)."),
+    preset: str = typer.Option("cpu", help="Config preset: cpu or paper; 'resume' reuses the run's config."),
+) -> None:
+    """Train VN-Bert offline. Extra arguments override config fields: model.hidden=128 train.steps=500."""
+    from nolo.data.dataset import DatasetError
+    from nolo.training import train as run_train
+
+    try:
+        result = run_train(preset, data, run, overrides=list(ctx.args) or None)
+    except (ValueError, DatasetError) as exc:
+        _fail(str(exc))
+    typer.echo(f"trained to step {result['step']}; run folder {result['run_dir']}")
+
+
+@app.command()
 def info(dataset: Path = typer.Argument(..., help="Dataset folder.")) -> None:
     """Summarise a dataset folder: scenes per family and split, frames, goals, episodes."""
     from collections import Counter
