@@ -152,3 +152,25 @@ def test_missing_labels_and_short_videos_are_reported(tiny_root, tmp_path):
         train("cpu", tiny_root, tmp_path / "r", TINY_OVERRIDES + " train.labels=matching train.steps=1")
     with pytest.raises(ValueError, match="longer than train.horizon"):
         train("cpu", tiny_root, tmp_path / "r2", tiny("train.steps=1 train.horizon=60"))
+
+
+@pytest.mark.parametrize("extra", ["", "model.visual_mode=finetune model.context_select=dedup"])
+def test_navigation_policy_acts_from_a_run_folder(tiny_root, tmp_path, extra):
+    from nolo.actions import Action
+    from nolo.training.inference import NavigationPolicy
+
+    train("cpu", tiny_root, tmp_path / "r", tiny("train.steps=1 " + extra))
+    scene = Dataset(tiny_root).scenes()[0]
+    frames = scene.frames()
+    policy = NavigationPolicy(tmp_path / "r", epsilon=1.0)
+    with pytest.raises(ValueError, match="reset"):
+        policy.act(frames[0], frames[-1])
+    policy.reset(frames, scene.actions)
+    steps = [policy.act(frames[t], frames[-1]) for t in range(3)]
+    for s in steps:
+        assert 0 <= s.semantic < 9 and s.action in (Action.MOVE_FORWARD, Action.TURN_LEFT, Action.TURN_RIGHT)
+        assert s.repeat == s.semantic % 3 + 1 and 0 <= s.stop_probability <= 1
+    policy.reset(frames, scene.actions)  # a new episode starts from h_0 again: same decisions
+    assert [policy.act(frames[t], frames[-1]).semantic for t in range(3)] == [s.semantic for s in steps]
+    with pytest.raises(ValueError, match="N-1 actions"):
+        policy.reset(frames, scene.actions[:-2])
