@@ -153,11 +153,11 @@ def test_torch_weights_are_loaded_without_unpickling_code(tmp_path):
 
 
 def test_sign_convention_left_turn_moves_content_right():
-    # A pure image shift to the right by a fifth of the width, between unrelated forward pairs.
+    # Forward steps in the synthetic room, and every third pair a pure image shift by a fifth
+    # of the width: content moving right must read as TURN_LEFT, moving left as TURN_RIGHT.
     cam = SyntheticCamera(96, 85.0, seed=2)
-    base = cam.frame()[..., 0]
-    frames = [base]
-    actions = []
+    cam.pos = np.array([-2.0, 0.0])
+    frames, actions = [cam.frame()[..., 0]], []
     for k in range(24):
         if k % 3 == 2:
             shift = 19 if k % 2 else -19
@@ -165,14 +165,11 @@ def test_sign_convention_left_turn_moves_content_right():
             actions.append(L if shift > 0 else R)
         else:
             cam.step(F)
-            cam.step(L) if k == 10 else None
             frames.append(cam.frame()[..., 0])
-            actions.append(F if k != 10 else -1)
+            actions.append(None)  # a step that may also carry the previous roll: not scored
     labels = label_video(np.stack(frames), "dis")
-    actions = np.array(actions)
-    turns = actions != F
-    known = actions >= 0
-    assert (labels.actions[turns & known] == actions[turns & known]).all()
+    turns = [t for t, a in enumerate(actions) if a is not None]
+    assert [int(labels.actions[t]) for t in turns] == [actions[t] for t in turns]
 
 
 @pytest.mark.parametrize("fov,backend", [(55.0, "dis"), (85.0, "dis"), (110.0, "dis"), (85.0, "farneback")])

@@ -33,10 +33,11 @@ import numpy as np
 from nolo.actions import Action
 
 FORWARD_ZOOMS = (1.0, 1.3, 1.7)
-# Mean absolute grey-level difference (0-255 scale, working resolution) below which a pair
-# counts as "no motion": H.264 noise on an unchanged frame stays well below it, and any real
-# 0.25 m step or turn changes the frame by several grey levels on average.
-STATIC_MAD = 1.0
+# Mean absolute grey-level difference (0-255 scale, 48 px) below which a pair counts as "no
+# motion". Repeated frames through H.264 (crf 20) measured <= 0.19 at the 99th percentile;
+# a turn in front of a nearly blank wall can change the frame by as little as 0.2-1 grey
+# levels, and those pairs are better left to the hypotheses than called blocked.
+STATIC_MAD = 0.25
 CALIB_SHIFTS = (0.08, 0.7)  # range of turn shifts searched, fraction of width (a 30 deg turn: ~0.2-0.65)
 CALIB_PAIRS = 60
 # Horizontal fields of view tried for the exact turn model (degrees); a phone's main camera is ~65-75.
