@@ -174,3 +174,18 @@ def test_navigation_policy_acts_from_a_run_folder(tiny_root, tmp_path, extra):
     assert [policy.act(frames[t], frames[-1]).semantic for t in range(3)] == [s.semantic for s in steps]
     with pytest.raises(ValueError, match="N-1 actions"):
         policy.reset(frames, scene.actions[:-2])
+
+
+def test_held_out_evaluation_is_logged_and_does_not_disturb_training(tiny_root, tmp_path):
+    val_root = tmp_path / "data"
+    import shutil
+
+    shutil.copytree(tiny_root, val_root, ignore=shutil.ignore_patterns(".nolo_cache"))
+    make_tiny_dataset(val_root, n_scenes=1, num_frames=40, split="val", seed=7)
+    plain = train("cpu", val_root, tmp_path / "a", tiny("train.steps=4"))["history"]
+    with_eval = train("cpu", val_root, tmp_path / "b", tiny("train.steps=4 train.eval_split=val train.eval_every=2"))["history"]
+    assert [h["total"] for h in plain] == [h["total"] for h in with_eval]
+    evals = [h["eval"] for h in with_eval if "eval" in h]
+    assert len(evals) == 2 and 0 <= evals[0]["action_acc"] <= 1 and evals[0]["action"] > 0
+    lines = [json.loads(x) for x in (tmp_path / "b" / "metrics.jsonl").read_text().splitlines()]
+    assert sum("eval" in x for x in lines) == 2

@@ -92,6 +92,13 @@ class TrainConfig:
     """Where frozen-encoder features are cached (None: <dataset_root>/.nolo_cache/features)."""
     progress: bool = True
     """Show a tqdm progress bar."""
+    eval_split: str | None = None
+    """Also measure the losses and action accuracy on this split's scenes (e.g. a held-out split),
+    on fixed samples without augmentation, logged as eval/*. None: no evaluation."""
+    eval_every: int = 100
+    """Evaluate every this many updates (and at the end)."""
+    eval_batches: int = 4
+    """Batches of ``batch_size`` samples per evaluation."""
 
     @classmethod
     def paper(cls, **overrides: Any) -> TrainConfig:
@@ -106,7 +113,8 @@ class TrainConfig:
         return cls(**base)
 
     def validate(self) -> None:
-        for name in ("steps", "batch_size", "scenes_per_batch", "horizon", "log_every", "checkpoint_every"):
+        for name in ("steps", "batch_size", "scenes_per_batch", "horizon", "log_every", "checkpoint_every",
+                     "eval_every", "eval_batches"):
             if getattr(self, name) < 1:
                 raise ValueError(f"train.{name} must be >= 1, got {getattr(self, name)}")
         if self.batch_size % self.scenes_per_batch:
@@ -222,7 +230,7 @@ def _parse_value(raw: str, tp, key: str):
 # Settings that may change when a run is resumed: they do not change what is computed.
 RESUMABLE_KEYS = frozenset(
     {"train.steps", "train.log_every", "train.checkpoint_every", "train.num_threads", "train.device",
-     "train.cache_dir", "train.progress"}
+     "train.cache_dir", "train.progress", "train.eval_split", "train.eval_every", "train.eval_batches"}
 )
 
 

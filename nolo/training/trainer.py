@@ -159,6 +159,11 @@ class Trainer:
         self.opt = torch.optim.AdamW(parameter_groups(self.model, t.weight_decay), lr=t.lr, betas=t.betas)
         self.data = TrainingData(cfg, dataset_root, log=self._log_line)
         self.sampler = Sampler(self.data, cfg, seed=t.seed * 1000 + self.rank)
+        self.eval_data = None
+        if t.eval_split is not None and self.is_main:
+            eval_cfg = Config.from_dict(cfg.to_dict())
+            eval_cfg.train.split = t.eval_split
+            self.eval_data = TrainingData(eval_cfg, dataset_root, log=self._log_line)
         self.step = 0
         self.use_amp = t.amp and self.device.type == "cuda"
         self.amp_dtype = torch.bfloat16 if self.use_amp and torch.cuda.is_bf16_supported() else torch.float16
@@ -213,6 +218,24 @@ class Trainer:
         out["grad_norm"] = float(grad_norm)
         out["lr"] = self._lr(self.step - 1)
         return out
+
+    @torch.no_grad()
+    def evaluate(self) -> dict[str, float]:
+        """Mean losses and accuracies on fixed held-out samples (same samples at every evaluation).
+        Runs on a forked RNG so that evaluating does not change the training run's randomness."""
+        t = self.cfg.train
+        sampler = Sampler(self.eval_data, self.cfg, seed=12345)
+        self.model.eval()
+        sums: dict[str, float] = {}
+        with torch.random.fork_rng(devices=[self.device] if self.device.type == "cuda" else []):
+            torch.manual_seed(12345)
+            for _ in range(t.eval_batches):
+                batch = _to(sampler.sample(t.batch_size, augment=False), self.device)
+                _, parts = compute_losses(self.model, batch, self.cfg, augment=False)
+                for k, v in parts.items():
+                    sums[k] = sums.get(k, 0.0) + float(v) / t.eval_batches
+        self.model.train()
+        return sums
 
     def _all_reduce_grads(self) -> None:
         grads = [p.grad for p in self.model.parameters() if p.grad is not None]
@@ -272,6 +295,14 @@ class Trainer:
                 if bar is not None:
                     bar.update(1)
                     bar.set_postfix(action=f"{out['action']:.3f}", total=f"{out['total']:.3f}")
+                if self.eval_data is not None and (self.step % t.eval_every == 0 or self.step == t.steps):
+                    ev = self.evaluate()
+                    with open(metrics_path, "a") as f:
+                        f.write(json.dumps({"step": self.step, "eval": ev}) + "\n")
+                    for k, v in ev.items():
+                        writer.add_scalar(f"eval/{k}", v, self.step)
+                    if history and history[-1]["step"] == self.step:
+                        history[-1]["eval"] = ev
                 if self.step % t.checkpoint_every == 0 or self.step == t.steps:
                     self.save()
         finally:
@@ -318,7 +349,12 @@ def plot_loss_curves(metrics_path: str | os.PathLike, png_path: str | os.PathLik
     for ax, name in zip(axes.flat, names, strict=False):
         pts = [(r["step"], r[name]) for r in recs if name in r]
         steps, vals = zip(*pts, strict=True)
-        ax.plot(steps, vals, lw=1)
+        ax.plot(steps, vals, lw=1, label="train")
+        ev = [(r["step"], r["eval"][name]) for r in recs if name in r.get("eval", {})]
+        if ev:
+            ax.plot(*zip(*ev, strict=True), "o--", ms=3, lw=1, label="eval")
+            ax.legend(fontsize=7)
+            vals = vals + tuple(v for _, v in ev)
         ax.set_title(name)
         ax.set_xlabel("update")
         if name != "action_acc" and min(vals) > 0:
