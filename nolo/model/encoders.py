@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import hashlib
 import os
+import warnings
 from pathlib import Path
 
 import numpy as np
@@ -120,6 +121,9 @@ def _resnet18(weights: str | None, pretrained: bool) -> FrameEncoder:
         net = torchvision.models.resnet18(weights=weights.split(":", 1)[1])  # downloads: needs internet
     else:
         net = torchvision.models.resnet18(weights=None)
+        if weights is None and pretrained:
+            warnings.warn("resnet18 has no offline default weights: starting from random init "
+                          "(pass a local Places365/ImageNet file as model.visual_weights)", stacklevel=3)
         if weights is not None:
             sd = load_weights_file(weights)
             # Places365 / ImageNet checkpoints carry a classifier of their own size: drop it.
