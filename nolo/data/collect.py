@@ -167,7 +167,7 @@ def render_goal_images(sim, object_id: int, context_poses: np.ndarray, cfg: Coll
     obj = sim.spec.targets[object_id]
     min_pixels = cfg.goal_min_visible_fraction * sim.config.resolution**2
     found: list[tuple[Pose, object]] = []
-    order = rng.permutation(len(region))[: 12 * cfg.goal_views]
+    order = rng.permutation(len(region))[: 30 * cfg.goal_views]
     for idx in order:
         x, z = nav.to_world(*region[idx])
         # look at the object, with some jitter so the views differ
