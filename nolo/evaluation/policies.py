@@ -1,0 +1,93 @@
+"""The policy protocol the evaluation runner drives, the random baseline, and the registry
+that builds any method from a JSON-able spec (so worker processes can rebuild it).
+
+    policy.reset(context_frames, goal_image, context_actions=None, seed=None)   # per episode
+    action = policy.act(observation_frame)                                    # primitive code
+
+`context_actions` are the context video's primitive action labels (pseudo labels, or the
+ground truth for an oracle); `seed` makes every random draw of an episode reproducible no
+matter which worker runs it.
+"""
+
+from __future__ import annotations
+
+from typing import Any, Protocol, runtime_checkable
+
+import numpy as np
+
+from nolo.actions import MOVEMENT_ACTIONS
+
+
+@runtime_checkable
+class Policy(Protocol):
+    def reset(self, context_frames, goal_image, context_actions=None, seed: int | None = None) -> None: ...
+
+    def act(self, observation) -> int: ...
+
+
+class RandomPolicy:
+    """The paper's random baseline: MoveForward / TurnLeft / TurnRight uniformly, never STOP."""
+
+    name = "random"
+    needs_labels = False
+
+    def __init__(self, seed: int = 0):
+        self.seed = int(seed)
+        self.rng = np.random.default_rng(self.seed)
+
+    def reset(self, context_frames=None, goal_image=None, context_actions=None, seed: int | None = None) -> None:
+        self.rng = np.random.default_rng(self.seed if seed is None else [self.seed, int(seed)])
+
+    def act(self, observation=None) -> int:
+        return int(MOVEMENT_ACTIONS[int(self.rng.integers(len(MOVEMENT_ACTIONS)))])
+
+
+POLICY_KINDS = ("random", "nolo", "topological", "lmm")
+
+
+def make_policy(spec: dict[str, Any]):
+    """Build a policy from {"kind": ..., **constructor arguments}.
+
+    kinds: random (seed), nolo (run_dir, beta, epsilon, stop_threshold, seed, label_backend,
+    device), topological (see TopologicalPolicy), lmm (see LMMPolicy: endpoint, model, api_key).
+    The key "labels" (which context labels the runner passes) is not a constructor argument.
+    """
+    if not isinstance(spec, dict) or "kind" not in spec:
+        raise ValueError(f"a method spec must be a dict with a 'kind' ({', '.join(POLICY_KINDS)}), got {spec!r}")
+    kwargs = {k: v for k, v in spec.items() if k not in ("kind", "labels")}
+    kind = spec["kind"]
+    try:
+        if kind == "random":
+            return RandomPolicy(**kwargs)
+        if kind == "nolo":
+            from nolo.serving.policy import NoloPolicy
+
+            return NoloPolicy(**kwargs)
+        if kind == "topological":
+            from nolo.evaluation.baselines import TopologicalPolicy
+
+            return TopologicalPolicy(**kwargs)
+        if kind == "lmm":
+            from nolo.evaluation.lmm import LMMPolicy
+
+            return LMMPolicy(**kwargs)
+    except TypeError as exc:  # an unknown or missing argument: name it in one line
+        raise ValueError(f"bad arguments for a {kind!r} policy: {exc}") from None
+    raise ValueError(f"unknown policy kind {kind!r}; choose from {', '.join(POLICY_KINDS)}")
+
+
+def labels_for(spec: dict[str, Any]) -> str | None:
+    """Which context labels the runner passes to the method: spec["labels"], else the trained
+    run's own label source for nolo, else "dis" pseudo labels; None for policies that need none."""
+    if spec.get("labels"):
+        return str(spec["labels"])
+    kind = spec.get("kind")
+    if kind == "random":
+        return None
+    if kind == "nolo":
+        from nolo.training.checkpoint import read_config
+
+        return read_config(spec["run_dir"]).train.labels
+    if kind == "lmm":
+        return None
+    return "dis"

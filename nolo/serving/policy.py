@@ -1,0 +1,167 @@
+"""NoloPolicy: a trained VN-Bert run folder behind the evaluation policy protocol.
+
+    policy = NoloPolicy("runs/nolo-cpu")
+    policy.reset("scene/context.mp4", "scene/goals/o05_0.png")   # encodes the video once
+    while True:
+        action = policy.act(frame)          # primitive action code (nolo.actions.Action)
+        if action == Action.STOP: break
+
+The context video is encoded by the self-attention layers once per distinct video ("look
+once"): a later reset with the same video (and labels) reuses the cached encoding and only
+restarts the recurrent state. Inference follows the paper's appendix A.2: the allowed set
+A^beta = {a : pi(a) / max pi > beta} (beta = 0.5); with probability epsilon (0.999) the
+allowed action with the highest Q, otherwise a uniformly random allowed one; the chosen
+semantic action runs for its repeat count; STOP as soon as the termination head's stop
+probability exceeds `stop_threshold`. Frames of any resolution are resized to the model's.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import os
+from collections import OrderedDict
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from nolo.actions import Action, from_semantic
+
+CONTEXT_CACHE_SIZE = 4
+
+
+def load_image(image) -> np.ndarray:
+    """An RGB uint8 (H, W, 3) array from a path or an array (grey and RGBA accepted)."""
+    if isinstance(image, (str, os.PathLike)):
+        import imageio.v3 as iio
+
+        path = Path(image)
+        if not path.is_file():
+            raise ValueError(f"goal image not found: {path}")
+        image = iio.imread(path)
+    arr = np.asarray(image)
+    if arr.ndim == 2:
+        arr = np.repeat(arr[..., None], 3, axis=-1)
+    if arr.ndim != 3 or arr.shape[-1] not in (3, 4):
+        raise ValueError(f"an image must be (H, W, 3) RGB, got shape {arr.shape}")
+    if arr.dtype != np.uint8:
+        raise ValueError(f"an image must be uint8, got {arr.dtype}")
+    return np.ascontiguousarray(arr[..., :3])
+
+
+def load_video(video) -> np.ndarray:
+    """(N, H, W, 3) uint8 frames from a video path or an array."""
+    if isinstance(video, (str, os.PathLike)):
+        from nolo.data.video import read_video
+
+        path = Path(video)
+        if not path.is_file():
+            raise ValueError(f"context video not found: {path}")
+        video = read_video(path)
+    arr = np.asarray(video)
+    if arr.ndim != 4 or arr.shape[-1] != 3 or arr.dtype != np.uint8:
+        raise ValueError(f"context frames must be (N, H, W, 3) uint8, got shape {arr.shape} {arr.dtype}")
+    if len(arr) < 2:
+        raise ValueError(f"a context video needs at least 2 frames, got {len(arr)}")
+    return arr
+
+
+def _digest(*arrays: np.ndarray) -> str:
+    h = hashlib.blake2b(digest_size=16)
+    for a in arrays:
+        a = np.ascontiguousarray(a)
+        h.update(str((a.shape, a.dtype.str)).encode())
+        h.update(a.data)
+    return h.hexdigest()
+
+
+class NoloPolicy:
+    """The trained in-context policy; see the module docstring."""
+
+    name = "nolo"
+
+    def __init__(self, run_dir: str | os.PathLike, device: str = "cpu", beta: float = 0.5, epsilon: float = 0.999,
+                 stop_threshold: float = 0.5, seed: int = 0, label_backend: str = "dis", num_threads: int | None = 1):
+        from nolo.training.inference import NavigationPolicy
+
+        if not 0.0 <= beta < 1.0:
+            raise ValueError(f"beta must be in [0, 1), got {beta}")
+        if not 0.0 <= epsilon <= 1.0:
+            raise ValueError(f"epsilon must be in [0, 1], got {epsilon}")
+        if num_threads:
+            # one thread per process: evaluation runs several workers on few cores
+            torch.set_num_threads(int(num_threads))
+        self._net = NavigationPolicy(run_dir, device=device, beta=beta, epsilon=epsilon, stop_threshold=stop_threshold, seed=seed)
+        self.model, self.cfg, self.device = self._net.model, self._net.cfg, self._net.device
+        self.beta, self.epsilon, self.stop_threshold = float(beta), float(epsilon), float(stop_threshold)
+        self.label_backend = label_backend
+        self.seed = int(seed)
+        self.rng = np.random.default_rng(seed)
+        self._cache: OrderedDict[str, object] = OrderedDict()
+        self.context_encodings = 0  # how many times a context video went through the SA layers
+        self.memory = None
+        self.state = None
+        self.goal = None
+        self._pending: list[int] = []
+        self.last_stop_probability = float("nan")
+
+    # ------------------------------------------------------------------ episode
+    @torch.no_grad()
+    def reset(self, context, goal_image, context_actions=None, seed: int | None = None) -> None:
+        """Start an episode: a context video (path or (N, H, W, 3) frames), a goal image (path or
+        array), optionally the context's primitive actions (N-1,) (else pseudo-labelled from the
+        pixels with `label_backend`), optionally a seed for the exploration draws."""
+        frames = load_video(context)
+        goal = load_image(goal_image)
+        key = _digest(frames) if context_actions is None else _digest(frames, np.asarray(context_actions, dtype=np.int64))
+        memory = self._cache.get(key)
+        if memory is None:
+            if context_actions is None:
+                from nolo.labeling import label_video
+
+                context_actions = label_video(frames, backend=self.label_backend).actions
+            actions = np.asarray(context_actions, dtype=np.int64)
+            if actions.shape != (len(frames) - 1,):
+                raise ValueError(f"need N-1 = {len(frames) - 1} context actions, got shape {actions.shape}")
+            self._net.reset(frames, actions)
+            memory = self._net.memory
+            self.context_encodings += 1
+            self._cache[key] = memory
+            while len(self._cache) > CONTEXT_CACHE_SIZE:
+                self._cache.popitem(last=False)
+        else:
+            self._cache.move_to_end(key)
+        self.memory, self.state = memory, memory.h0
+        from nolo.model.encoders import encode_frames, resize_frames
+
+        g = resize_frames(goal[None], self.cfg.model.image_size).to(self.device)
+        self.goal = encode_frames(self._net.goal_encoder, g)
+        self._pending = []
+        if seed is not None:
+            self.rng = np.random.default_rng(seed)
+
+    @torch.no_grad()
+    def act(self, observation) -> int:
+        """The next primitive action for an RGB observation (any resolution)."""
+        if self.memory is None:
+            raise ValueError("call reset(context, goal_image) before act()")
+        if self._pending:
+            return self._pending.pop()
+        from nolo.model.vn_bert import allowed_actions
+
+        obs = load_image(observation)
+        emb = self.model.embed_frames(self._net._visual_inputs(obs[None]))
+        out = self.model.step(self.memory, self.state, emb, self.goal)
+        self.state = out.state
+        self.last_stop_probability = float(out.termination.softmax(-1)[0, 1])
+        if self.last_stop_probability > self.stop_threshold:
+            return int(Action.STOP)
+        allowed = np.flatnonzero(allowed_actions(out.logits, self.beta)[0].cpu().numpy())
+        if self.rng.random() < self.epsilon:
+            q = out.q[0].cpu().numpy()
+            k = int(allowed[np.argmax(q[allowed])])
+        else:
+            k = int(self.rng.choice(allowed))
+        action, repeat = from_semantic(k)
+        self._pending = [int(action)] * (repeat - 1)
+        return int(action)
