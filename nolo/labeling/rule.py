@@ -38,12 +38,12 @@ FORWARD_ZOOMS = (1.0, 1.3, 1.7)
 # a turn in front of a nearly blank wall can change the frame by as little as 0.2-1 grey
 # levels, and those pairs are better left to the hypotheses than called blocked.
 STATIC_MAD = 0.25
-CALIB_SHIFTS = (0.08, 0.7)  # range of turn shifts searched, fraction of width (a 30 deg turn: ~0.2-0.65)
+CALIB_SHIFTS = (0.08, 0.8)  # turn shifts searched, fraction of width (30 deg: ~0.2 at 110 deg FOV, ~0.8 at 40)
 CALIB_PAIRS = 60
 # Horizontal fields of view tried for the exact turn model (degrees); a phone's main camera is ~65-75.
-YAW_FOVS = (50.0, 65.0, 80.0, 95.0, 110.0)
+YAW_FOVS = (35.0, 50.0, 65.0, 80.0, 95.0, 110.0)
 YAW_PITCHES = (0.0, -10.0, -20.0, -30.0)  # camera pitch (degrees, negative = looking down) tried with them
-YAW_VOTERS = 12  # voters used to pick the turn model (each candidate costs two flows per voter)  # pairs used to calibrate c
+YAW_VOTERS = 16  # voters used to pick the turn model (each candidate costs two flows per voter)  # pairs used to calibrate c
 MIN_VOTES = 2.0  # below this total vote weight the video is taken to contain no turns
 MIN_OVERLAP = 0.15
 CENTRE_TOLERANCE = 0.05  # fraction of width: residual sideways flow at the centre a right hypothesis may leave
@@ -194,7 +194,7 @@ def calibrate_turn_shift(scorer, states: list, e_forward: np.ndarray, width: int
     step = 2.0 / width if width >= 40 else 1.0 / width  # two pixels: coarse pass, refined below
     grid = np.arange(lo, hi + 1e-9, step)
     votes: dict[int, float] = {}
-    voters: list[tuple[int, float]] = []
+    voters: list[tuple[int, float, int]] = []  # (pair, gain, grid index voted for)
     for i in cand:
         hyps = [("shift", s) for s in grid] + [("shift", -s) for s in grid]
         # Coarse pass without flow: a pure shift already lines up a turn pair near the right c.
@@ -209,7 +209,7 @@ def calibrate_turn_shift(scorer, states: list, e_forward: np.ndarray, width: int
         if gain <= 0.1:  # not clearly a turn: it should not pull c towards forward-motion noise
             continue
         votes[k % len(grid)] = votes.get(k % len(grid), 0.0) + gain
-        voters.append((i, gain))
+        voters.append((i, gain, k % len(grid)))
     total = float(sum(votes.values()))
     if total < MIN_VOTES:
         return {"turn_shift": None, "votes": total, "voters": len(voters)}
@@ -220,7 +220,8 @@ def calibrate_turn_shift(scorer, states: list, e_forward: np.ndarray, width: int
     sel = slice(max(j - 1, 0), j + 2)
     c = float((grid[sel] * weights[sel]).sum() / max(weights[sel].sum(), 1e-9))
     # Refine to one pixel on the voters that agree with the mode.
-    agree = [i for i, _ in voters][:20]
+    # The strongest voters within a bin of the mode (turn pairs, not stray matches elsewhere).
+    agree = [i for i, _, _ in sorted((v for v in voters if abs(v[2] - j) <= 1), key=lambda v: -v[1])][:20]
     fine = c + np.arange(-2, 3) / width
     fine = fine[fine > 0]
     if agree:
