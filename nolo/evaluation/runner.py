@@ -251,7 +251,7 @@ def run_chunk(task: dict, sim=None) -> list[dict]:
         if ep.episode_id not in wanted:
             continue
         rec = run_episode(sim, policy, scene, ep, frames, actions, cfg, seed=int(task["seed"]))
-        rec = {"method": task["method"], "seed": int(task["seed"]), "labels": task["labels"], **rec}
+        rec = {"method": task["method"], "seed": int(task["seed"]), "labels": task["labels"], "spec": spec, **rec}
         append_result(task["results"], rec)
         out.append(rec)
     return out
@@ -261,12 +261,19 @@ def plan_tasks(dataset_root, methods: dict[str, Any], results_path: Path, scene_
                protocols: tuple[str, ...], cfg: RunConfig, chunk_size: int, max_episodes: int | None) -> tuple[list[dict], int]:
     """The chunks still to run and the number of episodes already in the results file."""
     ds = Dataset(dataset_root)
-    done = {result_key(r) for r in read_results(results_path)}
+    existing = read_results(results_path)
+    done = {result_key(r) for r in existing}
+    known_specs = {(r["method"], int(r["seed"])): r.get("spec") for r in existing}
     tasks, skipped = [], 0
     for method, specs in methods.items():
         for seed_index, spec in enumerate(specs):
             labels = labels_for(spec)
             seed = int(spec.get("seed", seed_index))
+            old = known_specs.get((method, seed), spec)
+            if old != spec:
+                # resuming must not mix two different policies under one name
+                raise ValueError(f"{results_path} already holds method {method!r} seed {seed} with spec {old}, "
+                                 f"not {spec}: rename the method or use another output folder")
             for sid in scene_ids:
                 scene = ds.scene(sid)
                 if labels and labels != "ground_truth" and not scene.has_labels(labels):

@@ -1,0 +1,82 @@
+"""`evaluate`: run methods on a dataset's test episodes and write the results folder."""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+from typing import Any
+
+from nolo.data.dataset import Dataset
+from nolo.evaluation.report import write_report
+from nolo.evaluation.runner import MAX_STEPS, PROTOCOLS, RunConfig, read_results, run_evaluation
+
+TEST_SPLITS = ("unseen_layout", "unseen_room", "test")
+
+
+def select_scenes(dataset_root, splits=None, scene_ids=None) -> list[str]:
+    """Scene ids to evaluate: explicit ids, or every scene of the given splits (default: the
+    test splits unseen_layout, unseen_room, test). A split may be "family/split"."""
+    ds = Dataset(dataset_root)
+    available = ds.scene_ids()
+    if scene_ids:
+        unknown = [s for s in scene_ids if s not in available]
+        if unknown:
+            raise ValueError(f"scenes not in {dataset_root}: {', '.join(unknown)}")
+        return list(scene_ids)
+    wanted = list(splits) if splits else list(TEST_SPLITS)
+    out = []
+    for s in wanted:
+        family, _, split = s.rpartition("/")
+        found = ds.scene_ids(family=family or None, split=split)
+        if not found and splits:
+            raise ValueError(f"no scene of split {s!r} in {dataset_root}")
+        out += [x for x in found if x not in out]
+    if not out:
+        raise ValueError(f"no scene of the splits {', '.join(wanted)} in {dataset_root}: pass splits= or scene_ids=")
+    return out
+
+
+def evaluate(
+    dataset_root: str | os.PathLike,
+    methods: dict[str, Any],
+    out_dir: str | os.PathLike,
+    splits: list[str] | None = None,
+    scene_ids: list[str] | None = None,
+    protocol: str = "both",
+    success: str = "visible",
+    max_steps: int = MAX_STEPS,
+    workers: int = 1,
+    max_episodes: int | None = None,
+    chunk_size: int = 5,
+    maps: int = 6,
+    show_progress: bool = True,
+    sim=None,
+) -> dict[str, Any]:
+    """Evaluate `methods` and write `<out_dir>/results.jsonl` (resumable) and the report.
+
+    methods: {name: spec or [spec per training seed]}, spec = {"kind": "random" | "nolo" |
+    "topological" | "lmm", ...constructor arguments, optional "labels": context label source}.
+    Example: {"random": {"kind": "random"}, "nolo": [{"kind": "nolo", "run_dir": "runs/s0"},
+    {"kind": "nolo", "run_dir": "runs/s1"}], "topological": {"kind": "topological"}}.
+    protocol: "random", "trajectory" or "both". success: "visible" (paper) or "stop".
+    Returns {"results": path, "index": path, "episodes": n, "scenes": [...]}.
+    """
+    if protocol == "both":
+        protocols = PROTOCOLS
+    elif protocol in PROTOCOLS:
+        protocols = (protocol,)
+    else:
+        raise ValueError(f"unknown protocol {protocol!r}; choose from random, trajectory, both")
+    scenes = select_scenes(dataset_root, splits, scene_ids)
+    out_dir = Path(out_dir)
+    results = out_dir / "results.jsonl"
+    cfg = RunConfig(max_steps=max_steps, success=success)
+    run_evaluation(dataset_root, methods, results, scenes, protocols, cfg, workers=workers, chunk_size=chunk_size,
+                   max_episodes=max_episodes, show_progress=show_progress, sim=sim)
+    # report only what this call asked for: the file may hold other methods / settings too
+    names = set(methods)
+    records = [r for r in read_results(results)
+               if r["method"] in names and r["scene_id"] in scenes and r["protocol"] in protocols
+               and r["success_mode"] == success and int(r["max_steps"]) == int(max_steps)]
+    index = write_report(records, out_dir, dataset_root=dataset_root, maps=maps)
+    return {"results": str(results), "index": str(index), "episodes": len(records), "scenes": scenes}

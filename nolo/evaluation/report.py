@@ -1,0 +1,252 @@
+"""A results folder from episode records: the paper's two tables, every number as JSON, bar
+charts, top-down maps of sample episodes, and an index.html that shows it all.
+
+Records of different settings (start protocol x success convention x step budget) are never
+mixed: each setting gets its own tables and charts.
+
+    <out>/index.html
+    <out>/results.json                     every number (per episode, scene, split, seed)
+    <out>/<setting>/comparison.md|.csv     methods x splits: SR, SPL, TL, NE (mean over seeds)
+    <out>/<setting>/ablation.md|.csv       methods x families: mean +- std over seeds
+    <out>/<setting>/sr.png, spl.png        bar charts per method and split (std over seeds)
+    <out>/<setting>/maps/<episode>__<method>.png
+"""
+
+from __future__ import annotations
+
+import csv
+import html
+import io
+import math
+import os
+from collections import defaultdict
+from pathlib import Path
+
+import numpy as np
+
+from nolo.evaluation.metrics import METRICS, PERCENT, aggregate, over_seeds, per_scene
+from nolo.fileio import write_json
+
+HEADERS = {"sr": "SR(%)", "spl": "SPL(%)", "tl": "TL", "ne": "NE"}
+
+
+def setting_of(rec: dict) -> str:
+    return f"{rec['protocol']}-{rec['success_mode']}-{int(rec['max_steps'])}"
+
+
+def _scale(metric: str, value: float) -> float:
+    return 100.0 * value if metric in PERCENT else value
+
+
+def _fmt(metric: str, value: float, std: float | None = None) -> str:
+    if value is None or (isinstance(value, float) and math.isnan(value)):
+        return "-"
+    s = f"{_scale(metric, value):.2f}"
+    return s if std is None else f"{s} ± {_scale(metric, std):.2f}"
+
+
+def _column_label(group: tuple[str, str]) -> str:
+    family, split = group
+    return f"{family}/{split}"
+
+
+def summarise(records: list[dict]) -> dict:
+    """Every aggregate of one setting's records, JSON-ready."""
+    methods = list(dict.fromkeys(r["method"] for r in records))
+    splits = sorted({(r["family"], r["split"]) for r in records})
+    families = sorted({r["family"] for r in records})
+    recs = [{**r, "family_split": _column_label((r["family"], r["split"]))} for r in records]
+    split_seed = aggregate(recs, by=("method", "seed", "family_split"))
+    split_mean = over_seeds(split_seed)
+    family_seed = aggregate(recs, by=("method", "seed", "family"))
+    family_mean = over_seeds(family_seed)
+    scenes = per_scene(recs, by=("method", "seed"))
+    return {
+        "methods": methods,
+        "splits": [_column_label(s) for s in splits],
+        "families": families,
+        "per_split_seed": [{"method": k[0], "seed": k[1], "split": k[2], **v} for k, v in split_seed.items()],
+        "per_split": [{"method": k[0], "split": k[1], **v} for k, v in split_mean.items()],
+        "per_family_seed": [{"method": k[0], "seed": k[1], "family": k[2], **v} for k, v in family_seed.items()],
+        "per_family": [{"method": k[0], "family": k[1], **v} for k, v in family_mean.items()],
+        "per_scene": [{"method": k[0], "seed": k[1], "scene_id": k[2], **v} for k, v in scenes.items()],
+    }
+
+
+def comparison_rows(summary: dict) -> tuple[list[str], list[list[str]]]:
+    """The performance-comparison table: one row per method, SR/SPL/TL/NE per split."""
+    cell = {(r["method"], r["split"]): r for r in summary["per_split"]}
+    header = ["Method"] + [f"{s} {HEADERS[m]}" for s in summary["splits"] for m in METRICS]
+    rows = []
+    for method in summary["methods"]:
+        row = [method]
+        for s in summary["splits"]:
+            r = cell.get((method, s))
+            row += [_fmt(m, r[m]) if r else "-" for m in METRICS]
+        rows.append(row)
+    return header, rows
+
+
+def ablation_rows(summary: dict) -> tuple[list[str], list[list[str]]]:
+    """The ablation table: one row per method, mean ± std over seeds per family."""
+    cell = {(r["method"], r["family"]): r for r in summary["per_family"]}
+    header = ["Method", "seeds"] + [f"{f} {HEADERS[m]}" for f in summary["families"] for m in METRICS]
+    rows = []
+    for method in summary["methods"]:
+        seeds = max((cell[(method, f)]["seeds"] for f in summary["families"] if (method, f) in cell), default=0)
+        row = [method, str(seeds)]
+        for f in summary["families"]:
+            r = cell.get((method, f))
+            row += [_fmt(m, r[m], r[m + "_std"]) if r else "-" for m in METRICS]
+        rows.append(row)
+    return header, rows
+
+
+def markdown_table(header: list[str], rows: list[list[str]]) -> str:
+    lines = ["| " + " | ".join(header) + " |", "|" + "|".join("---" for _ in header) + "|"]
+    lines += ["| " + " | ".join(r) + " |" for r in rows]
+    return "\n".join(lines) + "\n"
+
+
+def _write_csv(path: Path, header: list[str], rows: list[list[str]]) -> None:
+    buf = io.StringIO()
+    w = csv.writer(buf)
+    w.writerow(header)
+    w.writerows(rows)
+    _write_text(path, buf.getvalue())
+
+
+def _write_text(path: Path, text: str) -> None:
+    tmp = path.with_name(f".{path.name}.tmp")
+    tmp.write_text(text)
+    os.replace(tmp, path)
+
+
+def bar_chart(summary: dict, metric: str, path: Path, title: str) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    cell = {(r["method"], r["split"]): r for r in summary["per_split"]}
+    methods, splits = summary["methods"], summary["splits"]
+    width = 0.8 / max(len(splits), 1)
+    fig, ax = plt.subplots(figsize=(max(4.0, 1.2 * len(methods) + 2), 3.6), dpi=110)
+    x = np.arange(len(methods))
+    for j, s in enumerate(splits):
+        vals = [_scale(metric, cell[(m, s)][metric]) if (m, s) in cell else 0.0 for m in methods]
+        errs = [_scale(metric, cell[(m, s)][metric + "_std"]) if (m, s) in cell else 0.0 for m in methods]
+        ax.bar(x + (j - (len(splits) - 1) / 2) * width, vals, width, yerr=errs, capsize=3, label=s)
+    ax.set_xticks(x, methods, rotation=20, ha="right")
+    ax.set_ylabel(HEADERS[metric])
+    ax.set_ylim(0, 100)
+    ax.set_title(title)
+    ax.legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(path)
+    plt.close(fig)
+
+
+def sample_episodes(records: list[dict], count: int) -> list[dict]:
+    """Up to `count` records with paths: a success and a failure of each method first, then more."""
+    with_path = [r for r in records if r.get("path")]
+    picked, seen = [], set()
+    for want in (True, False):
+        for method in dict.fromkeys(r["method"] for r in with_path):
+            for r in with_path:
+                if r["method"] == method and r["success"] == want and id(r) not in seen:
+                    picked.append(r)
+                    seen.add(id(r))
+                    break
+    picked += [r for r in with_path if id(r) not in seen]
+    return picked[:count]
+
+
+def episode_map(rec: dict, dataset_root, path: Path) -> None:
+    from nolo.data.dataset import Dataset
+    from nolo.simulator.scenes import scene_from_id
+    from nolo.simulator.topdown import MapPath, save_map
+
+    spec = scene_from_id(rec["scene_id"])
+    paths = []
+    if dataset_root is not None:
+        scene = Dataset(dataset_root).scene(rec["scene_id"])
+        paths.append(MapPath(scene.poses, "context video", "#9a9a9a", 1.0, mark_start=False, mark_end=False))
+    outcome = "success" if rec["success"] else "failure"
+    paths.append(MapPath(np.asarray(rec["path"]), f"{rec['method']} ({outcome}, {int(rec['tl'])} steps)",
+                         "tab:green" if rec["success"] else "tab:red", 1.8))
+    category = spec.objects[rec["object_id"]].category
+    save_map(spec, path, paths, highlight=rec["object_id"],
+             title=f"{rec['episode_id']}: {rec['method']}, goal {category} (dashed ring: 1 m)")
+
+
+def _html_table(header: list[str], rows: list[list[str]]) -> str:
+    head = "".join(f"<th>{html.escape(h)}</th>" for h in header)
+    body = "".join("<tr>" + "".join(f"<td>{html.escape(c)}</td>" for c in r) + "</tr>" for r in rows)
+    return f"<table><thead><tr>{head}</tr></thead><tbody>{body}</tbody></table>"
+
+
+def write_report(records: list[dict], out_dir, dataset_root=None, maps: int = 6, title: str = "nolo evaluation") -> Path:
+    """Write the results folder (see the module docstring); returns the index.html path."""
+    out_dir = Path(out_dir)
+    if not records:
+        raise ValueError("no episode results to report")
+    missing = [k for k in ("method", "seed", "protocol", "success_mode", "max_steps", "family", "split", "scene_id", *METRICS)
+               if k not in records[0]]
+    if missing:
+        raise ValueError(f"episode records lack {', '.join(missing)}")
+    out_dir.mkdir(parents=True, exist_ok=True)
+    by_setting: dict[str, list[dict]] = defaultdict(list)
+    for r in records:
+        by_setting[setting_of(r)].append(r)
+    everything = {"settings": {}, "episodes": [{k: v for k, v in r.items() if k != "path"} for r in records]}
+    sections = []
+    for setting, recs in sorted(by_setting.items()):
+        d = out_dir / setting
+        (d / "maps").mkdir(parents=True, exist_ok=True)
+        summary = summarise(recs)
+        everything["settings"][setting] = summary
+        ch, crows = comparison_rows(summary)
+        ah, arows = ablation_rows(summary)
+        _write_text(d / "comparison.md", markdown_table(ch, crows))
+        _write_csv(d / "comparison.csv", ch, crows)
+        _write_text(d / "ablation.md", markdown_table(ah, arows))
+        _write_csv(d / "ablation.csv", ah, arows)
+        for metric in ("sr", "spl"):
+            bar_chart(summary, metric, d / f"{metric}.png", f"{HEADERS[metric]} ({setting})")
+        figures = []
+        for rec in sample_episodes(recs, maps):
+            name = f"{rec['episode_id']}__{rec['method']}-s{rec['seed']}.png"
+            episode_map(rec, dataset_root, d / "maps" / name)
+            figures.append((f"{setting}/maps/{name}", f"{rec['episode_id']} — {rec['method']} (seed {rec['seed']}): "
+                            f"{'success' if rec['success'] else 'failure'}, SPL {100 * rec['spl']:.1f} %, "
+                            f"{int(rec['tl'])} steps, NE {rec['ne']:.2f} m"))
+        protocol, mode, steps = setting.split("-")
+        sections.append(
+            f"<section><h2>Start protocol <code>{html.escape(protocol)}</code>, success <code>{html.escape(mode)}</code>, "
+            f"budget {html.escape(steps)} steps — {len(recs)} episodes</h2>"
+            f"<h3>Performance comparison (mean over seeds)</h3>{_html_table(ch, crows)}"
+            f"<h3>Per family, mean ± std over training seeds</h3>{_html_table(ah, arows)}"
+            f"<div class='charts'><img src='{setting}/sr.png' alt='SR per method and split'>"
+            f"<img src='{setting}/spl.png' alt='SPL per method and split'></div>"
+            "<h3>Sample episodes</h3><div class='maps'>"
+            + "".join(f"<figure><img src='{html.escape(src)}' alt='map'><figcaption>{html.escape(cap)}</figcaption></figure>"
+                      for src, cap in figures)
+            + "</div></section>"
+        )
+    write_json(out_dir / "results.json", everything)
+    page = (
+        "<!DOCTYPE html><html lang='en'><head><meta charset='utf-8'>"
+        f"<title>{html.escape(title)}</title><style>"
+        "body{font-family:sans-serif;margin:2em;max-width:1400px}table{border-collapse:collapse;margin:1em 0;font-size:13px}"
+        "td,th{border:1px solid #bbb;padding:3px 7px;text-align:right}td:first-child,th:first-child{text-align:left}"
+        "th{background:#eef}.charts img{max-width:48%;margin-right:1%}.maps{display:flex;flex-wrap:wrap;gap:12px}"
+        "figure{width:420px;margin:0}figure img{width:100%}figcaption{font-size:12px}"
+        "</style></head><body>"
+        f"<h1>{html.escape(title)}</h1><p>SR and SPL in %, TL in steps, NE in metres (geodesic). "
+        "Split values are means over scenes of per-scene means. Files: <a href='results.json'>results.json</a>.</p>"
+        + "".join(sections) + "</body></html>\n"
+    )
+    index = out_dir / "index.html"
+    _write_text(index, page)
+    return index
