@@ -323,8 +323,10 @@ def test_error_messages_name_the_file(tmp_path):
         label_video([np.zeros((32, 32, 3), np.uint8), np.zeros((40, 32, 3), np.uint8)])
     for exc in (UnreadableVideoError, VideoTooShortError, MixedFrameSizeError):
         assert issubclass(exc, LabelingError) and issubclass(exc, ValueError)
-    with pytest.raises(UnreadableVideoError, match="not a video file"):
+    with pytest.raises(UnreadableVideoError, match="no such video file or dataset folder: .*nothing-here"):
         label_path(tmp_path / "nothing-here")
+    with pytest.raises(UnreadableVideoError, match="broken.mp4"):
+        label_path(bad)
 
 
 def test_action_codes_match_the_action_space():

@@ -276,6 +276,8 @@ def label_path(
     Returns a summary dict: {"kind": "dataset"|"scene"|"video", ...}.
     """
     path = Path(path)
+    if not path.exists():
+        raise UnreadableVideoError(f"no such video file or dataset folder: {path}")
     if path.is_file():
         out = label_video_file(path, backend, **kwargs)
         labels = read_labels(out)
