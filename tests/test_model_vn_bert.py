@@ -156,3 +156,17 @@ def test_select_action_masks_q_with_the_policy():
     g = torch.Generator().manual_seed(0)
     acts = torch.cat([select_action(out, epsilon=0.0, generator=g)[0] for _ in range(50)])
     assert len(set(acts.tolist())) > 3  # epsilon 0: uniformly random
+
+
+def test_a_pretrained_visual_encoder_keeps_its_weights():
+    from nolo.model.encoders import build_encoder
+
+    torch.manual_seed(0)
+    enc = build_encoder("random")
+    enc.backbone.extra = torch.nn.Linear(4, 4)  # a Linear inside the encoder must not be re-initialised
+    before = {k: v.clone() for k, v in enc.state_dict().items()}
+    model = VNBert(tiny_cfg(visual_mode="finetune"), enc)
+    for k, v in model.encoder.state_dict().items():
+        torch.testing.assert_close(v, before[k])
+    feats = model.embed_frames(torch.rand(2, 3, 3, 16, 16))
+    assert feats.shape == (2, 3, 16)

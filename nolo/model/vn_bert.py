@@ -378,7 +378,9 @@ class VNBert(nn.Module):
         self.termination_head = nn.Linear(H, 2)
         self.utility_head = UtilityHead(cfg.visual_dim, cfg.utility_hidden)
         self.register_buffer("candidate_ids", torch.arange(cfg.num_actions), persistent=False)
-        self.apply(self._init_weights)
+        for name, child in self.named_children():
+            if name != "encoder":  # a pretrained encoder keeps its weights
+                child.apply(self._init_weights)
         self.q_target.load_state_dict(self.q_head.state_dict())
 
     def _init_weights(self, m: nn.Module) -> None:
