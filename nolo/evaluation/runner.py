@@ -189,10 +189,8 @@ def _jsonable(o):
 _state: dict[str, Any] = {}
 
 
-def _worker_init(num_threads: int = 1) -> None:
-    import torch
-
-    torch.set_num_threads(num_threads)
+def _worker_init() -> None:
+    # torch (when a policy needs it) sets its own thread count: NoloPolicy(num_threads=1)
     _state.clear()
 
 
@@ -302,8 +300,9 @@ def normalise_methods(methods: dict[str, Any]) -> dict[str, list[dict]]:
         if not specs:
             raise ValueError(f"method {name!r} has no spec")
         for s in specs:
-            make_policy_check(name, s)
-        out[name] = [dict(s) for s in specs]
+            make_policy_check(name, {k: (os.fspath(v) if isinstance(v, os.PathLike) else v) for k, v in s.items()} if isinstance(s, dict) else s)
+        # paths become strings: specs are stored in every result line and sent to workers
+        out[name] = [{k: (os.fspath(v) if isinstance(v, os.PathLike) else v) for k, v in s.items()} for s in specs]
     return out
 
 
@@ -346,7 +345,7 @@ def run_evaluation(dataset_root, methods: dict[str, Any], results_path, scene_id
     try:
         if workers <= 1:
             if sim is None:
-                _worker_init(1)
+                _worker_init()
             for t in tasks:
                 bar.update(len(run_chunk(t, sim=sim)))
         else:

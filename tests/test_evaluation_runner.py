@@ -1,0 +1,182 @@
+"""The evaluation runner on a tiny collected dataset: results, success conventions, resume,
+parallel workers, and the topological baseline."""
+
+import json
+
+import numpy as np
+import pytest
+
+from nolo.actions import Action
+from nolo.data.dataset import Dataset, Episode
+from nolo.evaluation.metrics import path_length
+from nolo.evaluation.runner import RunConfig, read_results, result_key, run_episode, run_evaluation
+from nolo.simulator.scenes import scene_from_id
+
+METHODS = {"random": {"kind": "random", "seed": 3}, "topological": {"kind": "topological", "labels": "ground_truth"}}
+
+
+@pytest.fixture(scope="module")
+def tiny_ds(sim, tmp_path_factory):
+    from nolo.data.collect import CollectConfig, collect_scene
+    from nolo.simulator.scenes import generate_scene
+
+    root = tmp_path_factory.mktemp("evalds")
+    collect_scene(sim, generate_scene("apartments", 1, 1), root,
+                  CollectConfig(num_frames=120, rollouts=1, goal_views=2, episodes_per_goal=2))
+    return root
+
+
+@pytest.fixture(scope="module")
+def first_run(sim, tiny_ds, tmp_path_factory):
+    out = tmp_path_factory.mktemp("evalres") / "results.jsonl"
+    scene = Dataset(tiny_ds).scene_ids()[0]
+    records = run_evaluation(tiny_ds, METHODS, out, [scene], cfg=RunConfig(max_steps=30), max_episodes=2,
+                             chunk_size=1, show_progress=False, sim=sim)
+    return out, records
+
+
+class Scripted:
+    """Plays a fixed list of actions, then repeats the last one."""
+
+    def __init__(self, actions):
+        self.actions = list(actions)
+
+    def reset(self, context_frames, goal_image, context_actions=None, seed=None):
+        self.t = 0
+
+    def act(self, observation):
+        a = self.actions[min(self.t, len(self.actions) - 1)]
+        self.t += 1
+        return a
+
+
+def test_every_method_runs_every_episode_of_both_protocols(sim, tiny_ds, first_run):
+    path, records = first_run
+    scene = Dataset(tiny_ds).scenes()[0]
+    want = {(m, p, e.episode_id) for m in METHODS for p in ("random", "trajectory") for e in scene.episodes(p)[:2]}
+    assert {(r["method"], r["protocol"], r["episode_id"]) for r in records} == want
+    assert len(records) == len(want) == len(path.read_text().splitlines())
+    sim.load_scene(scene_from_id(scene.scene_id))
+    for r in records:
+        assert r["success_mode"] == "visible" and r["max_steps"] == 30 and r["split"] == "train"
+        assert 0 <= r["tl"] <= 30 and (r["success"] or r["stopped"] or r["tl"] == 30)
+        assert r["path_length"] == pytest.approx(path_length(r["path"]), abs=1e-2)
+        assert len(r["path"]) - 1 <= r["tl"]  # a STOP adds a step but no pose
+        x, z, _ = r["path"][-1]
+        assert r["ne"] == pytest.approx(sim.nav.geodesic_distance(x, z, r["object_id"]), abs=0.05)
+        assert r["spl"] == (0.0 if not r["success"] else pytest.approx(r["geodesic_distance"] / max(r["path_length"], r["geodesic_distance"])))
+        assert r["path"][0][:2] == pytest.approx(list(r["start"][:2]), abs=1e-3)
+
+
+def test_random_policy_is_reproducible_per_episode(sim, tiny_ds, first_run, tmp_path):
+    _, records = first_run
+    scene = Dataset(tiny_ds).scene_ids()[0]
+    again = run_evaluation(tiny_ds, {"random": METHODS["random"]}, tmp_path / "r.jsonl", [scene], protocols=("trajectory",),
+                           cfg=RunConfig(max_steps=30), max_episodes=2, show_progress=False, sim=sim)
+    before = {r["episode_id"]: r["path"] for r in records if r["method"] == "random" and r["protocol"] == "trajectory"}
+    assert {r["episode_id"]: r["path"] for r in again} == before
+
+
+def test_killed_run_resumes_without_losing_or_repeating(sim, tiny_ds, first_run, tmp_path):
+    path, records = first_run
+    scene = Dataset(tiny_ds).scene_ids()[0]
+    lines = path.read_bytes().split(b"\n")
+    killed = tmp_path / "results.jsonl"
+    killed.write_bytes(b"\n".join(lines[:3]) + b"\n" + lines[3][:25])  # torn fourth line
+    assert len(read_results(killed)) == 3
+    resumed = run_evaluation(tiny_ds, METHODS, killed, [scene], cfg=RunConfig(max_steps=30), max_episodes=2,
+                             show_progress=False, sim=sim)
+    assert killed.read_bytes().startswith(b"\n".join(lines[:3]) + b"\n")  # nothing already written is lost
+    keys = [result_key(r) for r in resumed]
+    assert len(keys) == len(set(keys)) == len(records)
+    assert sorted(keys) == sorted(result_key(r) for r in records)
+    # a complete file: nothing is run again
+    assert run_evaluation(tiny_ds, METHODS, killed, [scene], cfg=RunConfig(max_steps=30), max_episodes=2,
+                          show_progress=False, sim=sim) == resumed
+    with pytest.raises(ValueError, match="already holds method 'random' seed 3 with spec"):
+        run_evaluation(tiny_ds, {"random": {"kind": "random", "seed": 3, "labels": "dis"}}, killed, [scene],
+                       cfg=RunConfig(max_steps=30), max_episodes=2, show_progress=False, sim=sim)
+
+
+def _goal_episode(scene, goal):
+    # start where a goal image was taken: visible within 1 m by construction
+    return Episode("at-goal", "random", goal.object_id, goal.path, goal.pose, 0.0, None)
+
+
+def test_success_conventions(sim, tiny_ds):
+    scene = Dataset(tiny_ds).scenes()[0]
+    sim.load_scene(scene_from_id(scene.scene_id))
+    goal = scene.goals[0]
+    ep = _goal_episode(scene, goal)
+    frames = scene.frames()
+    turn = Scripted([Action.TURN_LEFT])
+    vis = run_episode(sim, turn, scene, ep, frames, None, RunConfig(max_steps=12, success="visible"))
+    assert vis["success"] and vis["tl"] == 0 and vis["spl"] == 1.0
+    stop_needed = run_episode(sim, turn, scene, ep, frames, None, RunConfig(max_steps=12, success="stop"))
+    assert not stop_needed["success"] and stop_needed["tl"] == 12 and stop_needed["ne"] == 0.0
+    stopped = run_episode(sim, Scripted([Action.STOP]), scene, ep, frames, None, RunConfig(max_steps=12, success="stop"))
+    assert stopped["success"] and stopped["stopped"] and stopped["tl"] == 1 and stopped["success_mode"] == "stop"
+    # a STOP far from the goal fails in both conventions
+    far = scene.episodes("random")[0]
+    for mode in ("visible", "stop"):
+        r = run_episode(sim, Scripted([Action.STOP]), scene, far, frames, None, RunConfig(max_steps=12, success=mode))
+        assert not r["success"] and r["tl"] == 1 and r["ne"] == pytest.approx(far.geodesic_distance, abs=0.05)
+    with pytest.raises(ValueError, match="not a primitive action"):
+        run_episode(sim, Scripted([7]), scene, far, frames, None, RunConfig(max_steps=5))
+
+
+def test_parallel_workers_match_one_process(sim, tiny_ds, first_run, tmp_path):
+    _, records = first_run
+    scene = Dataset(tiny_ds).scene_ids()[0]
+    par = run_evaluation(tiny_ds, {"random": METHODS["random"]}, tmp_path / "p.jsonl", [scene], protocols=("trajectory",),
+                         cfg=RunConfig(max_steps=30), max_episodes=2, workers=2, chunk_size=1, show_progress=False)
+    one = {(r["protocol"], r["episode_id"]): r["path"] for r in records if r["method"] == "random" and r["protocol"] == "trajectory"}
+    assert {(r["protocol"], r["episode_id"]): r["path"] for r in par} == one
+    for line in (tmp_path / "p.jsonl").read_text().splitlines():
+        json.loads(line)  # whole lines only
+
+
+def test_bad_inputs_are_one_line_errors(tiny_ds, tmp_path):
+    scene = Dataset(tiny_ds).scene_ids()[0]
+    with pytest.raises(ValueError, match="unknown start protocol"):
+        run_evaluation(tiny_ds, METHODS, tmp_path / "x.jsonl", [scene], protocols=("teleport",))
+    with pytest.raises(ValueError, match="spec needs 'kind'"):
+        run_evaluation(tiny_ds, {"m": {"kind": "oracle"}}, tmp_path / "x.jsonl", [scene])
+    with pytest.raises(ValueError, match="not a training run folder"):
+        run_evaluation(tiny_ds, {"m": {"kind": "nolo", "run_dir": str(tmp_path)}}, tmp_path / "x.jsonl", [scene])
+    with pytest.raises(ValueError, match="needs labels 'dis'"):
+        run_evaluation(tiny_ds, {"t": {"kind": "topological"}}, tmp_path / "x.jsonl", [scene])
+    with pytest.raises(ValueError, match="unknown success mode"):
+        RunConfig(success="maybe")
+    with pytest.raises(ValueError, match="bad arguments for a 'random' policy"):
+        from nolo.evaluation.policies import make_policy
+
+        make_policy({"kind": "random", "temperature": 2})
+    damaged = tmp_path / "d.jsonl"
+    damaged.write_text('{"a": 1}\nnot json\n{"b": 2}\n')
+    with pytest.raises(ValueError, match="damaged line 2"):
+        read_results(damaged)
+    assert not (tmp_path / "x.jsonl").exists() or (tmp_path / "x.jsonl").read_text() == ""
+
+
+def test_topological_policy_follows_the_context(tiny_ds):
+    from nolo.evaluation.baselines import TopologicalPolicy, frame_features
+
+    scene = Dataset(tiny_ds).scenes()[0]
+    frames, actions = scene.frames(), scene.actions
+    feats = frame_features(frames)
+    # a step whose two frames differ (not a blocked move) and whose goal frame is unique
+    t = next(t for t in range(20, 100) if feats[t] @ feats[t + 1] < 0.99 and np.sort(feats @ feats[t + 1])[-2] < 0.99)
+    pol = TopologicalPolicy(loop_min_gap=len(frames))  # no loop closures: the graph is the trajectory
+    pol.reset(frames, frames[t + 1], actions)
+    assert pol.goal_node == t + 1 and pol.loop_closures == 0
+    assert pol.act(frames[t]) == actions[t]  # one edge from the goal: take its action
+    pol.reset(frames, frames[t + 1], actions)
+    assert pol.act(frames[t + 1]) == Action.STOP
+    assert np.isfinite(pol.cost_to_goal[: t + 1]).all()
+    assert not np.isfinite(pol.cost_to_goal[t + 2 :]).all()  # without loop closures later frames cannot go back
+    loops = TopologicalPolicy(loop_threshold=0.9)
+    loops.reset(frames, frames[-1], actions)
+    assert loops.loop_closures > 0 and np.isfinite(loops.cost_to_goal[0])
+    with pytest.raises(ValueError, match="N-1"):
+        TopologicalPolicy().reset(frames, frames[0], actions[:-3])
