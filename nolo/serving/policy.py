@@ -104,6 +104,7 @@ class NoloPolicy:
         self.goal = None
         self._pending: list[int] = []
         self.last_stop_probability = float("nan")
+        self.last_semantic: int | None = None  # the semantic class of the last decision (None: STOP)
 
     # ------------------------------------------------------------------ episode
     @torch.no_grad()
@@ -155,6 +156,7 @@ class NoloPolicy:
         self.state = out.state
         self.last_stop_probability = float(out.termination.softmax(-1)[0, 1])
         if self.last_stop_probability > self.stop_threshold:
+            self.last_semantic = None
             return int(Action.STOP)
         allowed = np.flatnonzero(allowed_actions(out.logits, self.beta)[0].cpu().numpy())
         if self.rng.random() < self.epsilon:
@@ -162,6 +164,7 @@ class NoloPolicy:
             k = int(allowed[np.argmax(q[allowed])])
         else:
             k = int(self.rng.choice(allowed))
+        self.last_semantic = k
         action, repeat = from_semantic(k)
         self._pending = [int(action)] * (repeat - 1)
         return int(action)

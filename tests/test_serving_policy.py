@@ -1,0 +1,150 @@
+"""NoloPolicy: look-once context cache, recurrent state, the appendix inference rule,
+semantic-action repeats, STOP, any resolution, and one-line errors."""
+
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+sys.path.insert(0, str(Path(__file__).parent))
+from conftest_training import TINY_OVERRIDES, make_tiny_dataset  # noqa: E402
+
+from nolo.actions import Action, from_semantic  # noqa: E402
+from nolo.data.dataset import Dataset  # noqa: E402
+from nolo.serving.policy import NoloPolicy  # noqa: E402
+from nolo.training import train  # noqa: E402
+
+torch.set_num_threads(1)
+
+
+@pytest.fixture(scope="module")
+def run(tmp_path_factory):
+    root = make_tiny_dataset(tmp_path_factory.mktemp("tiny") / "data", n_scenes=2, num_frames=48)
+    run_dir = tmp_path_factory.mktemp("run") / "r"
+    train("cpu", root, run_dir, TINY_OVERRIDES + " train.labels=ground_truth train.steps=2")
+    return root, run_dir
+
+
+def counting(policy, name):
+    """Wrap a model method to count its calls and keep what it returned."""
+    calls = []
+    original = getattr(policy.model, name)
+
+    def wrapper(*args, **kwargs):
+        out = original(*args, **kwargs)
+        calls.append(out)
+        return out
+
+    setattr(policy.model, name, wrapper)
+    return calls
+
+
+def test_context_is_encoded_once(run):
+    root, run_dir = run
+    scenes = Dataset(root).scenes()
+    frames, actions = scenes[0].frames(), scenes[0].actions
+    policy = NoloPolicy(run_dir)
+    encodes = counting(policy, "encode_context")
+    steps = counting(policy, "step")
+    policy.reset(frames, frames[-1], actions)
+    for t in range(6):
+        policy.act(frames[t])
+    assert len(encodes) == 1 and 1 <= len(steps) <= 6
+    policy.reset(frames, frames[10], actions)  # same video, new goal: no new encoding
+    policy.reset(scenes[0].video_path, frames[5], actions)  # the same video from its file
+    assert len(encodes) == 1 and policy.context_encodings == 1
+    policy.reset(scenes[1].frames(), frames[-1], scenes[1].actions)
+    assert len(encodes) == 2
+    policy.reset(frames, frames[-1], actions)  # back to the first video: still cached
+    assert len(encodes) == 2
+
+
+def test_reset_restarts_the_recurrent_state(run):
+    root, run_dir = run
+    scene = Dataset(root).scenes()[0]
+    frames, actions = scene.frames(), scene.actions
+    policy = NoloPolicy(run_dir, epsilon=0.5)
+    policy.reset(frames, frames[-1], actions, seed=7)
+    first = [policy.act(frames[t]) for t in range(12)]
+    assert not torch.equal(policy.state, policy.memory.h0)
+    policy.reset(frames, frames[-1], actions, seed=7)
+    assert torch.equal(policy.state, policy.memory.h0)
+    assert [policy.act(frames[t]) for t in range(12)] == first
+
+
+@pytest.mark.parametrize("epsilon", [1.0, 0.0])
+def test_appendix_inference_rule_and_repeats(run, epsilon):
+    root, run_dir = run
+    scene = Dataset(root).scenes()[0]
+    frames, actions = scene.frames(), scene.actions
+    policy = NoloPolicy(run_dir, epsilon=epsilon, stop_threshold=1.0, seed=1)
+    outs = counting(policy, "step")
+    policy.reset(frames, frames[-1], actions)
+    produced, decisions = [], []
+    for t in range(40):
+        before = len(outs)
+        produced.append(policy.act(frames[t % len(frames)]))
+        if len(outs) > before:
+            decisions.append((len(produced) - 1, policy.last_semantic, outs[-1]))
+    greedy_differs = 0
+    for (start, k, out), nxt in zip(decisions, decisions[1:] + [(len(produced), None, None)]):
+        probs = out.logits.softmax(-1)[0]
+        allowed = np.flatnonzero((probs / probs.max() > 0.5).numpy())
+        q = out.q[0].numpy()
+        best = int(allowed[np.argmax(q[allowed])])
+        assert k in allowed  # epsilon or not, only actions of A^beta are taken
+        if epsilon == 1.0:
+            assert k == best
+        greedy_differs += k != best
+        action, repeat = from_semantic(k)
+        run_ = produced[start : nxt[0]]
+        assert run_ == [int(action)] * len(run_) and len(run_) == (repeat if nxt[1] is not None else len(run_))
+        assert len(run_) <= repeat
+    assert len(decisions) >= 40 // 3
+    if epsilon == 0.0 and len(decisions) > 10:
+        # uniform over the allowed set: over many decisions it is not always the greedy one
+        assert greedy_differs > 0 or all(len(np.flatnonzero((o.logits.softmax(-1)[0] / o.logits.softmax(-1)[0].max() > 0.5).numpy())) == 1 for _, _, o in decisions)
+
+
+def test_stop_when_the_termination_head_fires_and_any_resolution(run):
+    root, run_dir = run
+    scene = Dataset(root).scenes()[0]
+    frames, actions = scene.frames(), scene.actions
+    policy = NoloPolicy(run_dir, stop_threshold=-1.0)
+    policy.reset(frames, frames[-1], actions)
+    assert policy.act(frames[0]) == Action.STOP and 0.0 <= policy.last_stop_probability <= 1.0
+    never = NoloPolicy(run_dir, stop_threshold=1.0)
+    big = np.repeat(np.repeat(frames, 3, axis=1), 2, axis=2)  # another size and aspect for everything
+    never.reset(big, np.zeros((50, 70, 3), np.uint8), actions)
+    assert never.act(np.full((200, 120, 3), 90, np.uint8)) in (0, 1, 2)
+
+
+def test_context_without_labels_is_pseudo_labelled(run):
+    root, run_dir = run
+    scene = Dataset(root).scenes()[0]
+    policy = NoloPolicy(run_dir)
+    policy.reset(scene.video_path, scene.goal_image(scene.goals[0]) if scene.goals else scene.frames()[-1])
+    assert policy.context_encodings == 1 and policy.act(scene.frames()[0]) in (0, 1, 2, 3)
+
+
+def test_bad_input_is_a_one_line_error(run, tmp_path):
+    root, run_dir = run
+    scene = Dataset(root).scenes()[0]
+    frames, actions = scene.frames(), scene.actions
+    policy = NoloPolicy(run_dir)
+    with pytest.raises(ValueError, match="reset"):
+        policy.act(frames[0])
+    with pytest.raises(ValueError, match="goal image not found"):
+        policy.reset(frames, tmp_path / "nope.png", actions)
+    with pytest.raises(ValueError, match="N-1 = 47 context actions"):
+        policy.reset(frames, frames[0], actions[:-2])
+    with pytest.raises(ValueError, match="uint8"):
+        policy.reset(frames.astype(np.float32), frames[0], actions)
+    with pytest.raises(ValueError, match="context video not found"):
+        policy.reset(tmp_path / "none.mp4", frames[0], actions)
+    with pytest.raises(ValueError, match="beta"):
+        NoloPolicy(run_dir, beta=1.5)
+    with pytest.raises(ValueError, match="not a training run folder"):
+        NoloPolicy(tmp_path)
