@@ -148,3 +148,19 @@ def test_view_cone_cull_never_loses_a_visible_object(sim):
             finally:
                 sim._maybe_in_view = culled
             assert np.array_equal(fast, exact)
+
+
+def test_vectorised_intersect_matches_miniworld(sim):
+    from miniworld.miniworld import MiniWorldEnv
+
+    sim.load_scene(generate_scene("buildings", 4, 1))
+    env = sim._env
+    rng = np.random.default_rng(2)
+    lo_x, hi_x, lo_z, hi_z = sim.spec.bounds
+    for _ in range(300):
+        pos = np.array([rng.uniform(lo_x, hi_x), 0.0, rng.uniform(lo_z, hi_z)])
+        fast = env.intersect(env.agent, pos, env.agent.radius)
+        slow = MiniWorldEnv.intersect(env, env.agent, pos, env.agent.radius)
+        assert (fast is True) == (slow is True) and (fast is None) == (slow is None)
+        if fast not in (True, None):
+            assert fast is slow

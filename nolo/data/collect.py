@@ -245,7 +245,7 @@ def make_episodes(sim, goals: dict[int, list[str]], visible: np.ndarray, context
 
 def collect_scene(sim, spec, out_root: str | os.PathLike, cfg: CollectConfig, progress=None) -> SceneStats:
     """Collect one scene into out_root/<scene_id>/ (atomically). `sim` is a loaded-or-not simulator."""
-    import imageio.v3 as iio
+    import cv2
 
     from nolo.data.video import write_video
     from nolo.simulator.navigation import wall_segments
@@ -317,7 +317,8 @@ def collect_scene(sim, spec, out_root: str | os.PathLike, cfg: CollectConfig, pr
     for i in seen:
         for k, (pose, obs) in enumerate(render_goal_images(sim, i, true_poses, cfg, goal_rng)):
             name = f"goals/o{i:02d}_{k}.png"
-            iio.imwrite(work / name, obs.frame)
+            # OpenCV's PNG writer at a light compression level: ~10x faster than the default
+            cv2.imwrite(str(work / name), cv2.cvtColor(obs.frame, cv2.COLOR_RGB2BGR), [cv2.IMWRITE_PNG_COMPRESSION, 3])
             goal_entries.append(
                 {
                     "object_id": i,

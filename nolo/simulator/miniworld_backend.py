@@ -36,8 +36,10 @@ except ImportError:
 import pyglet  # noqa: E402
 
 pyglet.options["headless"] = True
+pyglet.options["debug_gl"] = False  # no glGetError after every call: a quarter of the GL time
 
 from miniworld.entity import Box, ImageFrame, MeshEnt  # noqa: E402
+from miniworld.math import intersect_circle_segs  # noqa: E402
 from miniworld.miniworld import MiniWorldEnv  # noqa: E402
 from miniworld.opengl import Texture  # noqa: E402
 from miniworld.params import DEFAULT_PARAMS  # noqa: E402
@@ -80,6 +82,14 @@ def _register_texture(name: str) -> str:
             Texture.tex_paths[name] = [str(candidate)]
             return name
     raise ValueError(f"unknown texture {name!r}")
+
+
+class _StaticBox(Box):
+    """A box that never moves: drawn from the static display list instead of every frame."""
+
+    @property
+    def is_static(self):
+        return True
 
 
 class _HouseEnv(MiniWorldEnv):
@@ -147,7 +157,7 @@ class _HouseEnv(MiniWorldEnv):
             if obj.kind == "mesh":
                 ent = MeshEnt(mesh_name=obj.asset, height=obj.height, static=True)
             elif obj.kind == "box":
-                ent = Box(color=obj.asset, size=obj.size)
+                ent = _StaticBox(color=obj.asset, size=obj.size)
             elif obj.kind == "frame":
                 ent = ImageFrame(
                     pos=np.array([obj.x, obj.elevation, obj.z]), dir=obj.dir, tex_name=_register_texture(obj.asset), width=obj.size
@@ -163,7 +173,22 @@ class _HouseEnv(MiniWorldEnv):
     def reset(self, *, seed=None, options=None):
         obs, info = super().reset(seed=seed, options=options)
         self.agent.radius = self.config.agent_radius
+        # nothing but the agent moves: keep the obstacles as arrays for a vectorised intersect
+        others = [e for e in self.entities if e is not self.agent]
+        self._obstacles = others
+        self._obstacle_xzr = np.array([(e.pos[0], e.pos[2], e.radius) for e in others], dtype=np.float64).reshape(-1, 3)
         return obs, info
+
+    def intersect(self, ent, pos, radius):
+        """MiniWorld's intersect (walls, then entities), vectorised over the fixed obstacles."""
+        if ent is not self.agent or getattr(self, "_obstacles", None) is None:
+            return super().intersect(ent, pos, radius)
+        px, pz = float(pos[0]), float(pos[2])
+        if intersect_circle_segs(np.array([px, 0.0, pz]), radius, self.wall_segs):
+            return True
+        o = self._obstacle_xzr
+        hit = np.nonzero(np.hypot(o[:, 0] - px, o[:, 1] - pz) < radius + o[:, 2])[0]
+        return self._obstacles[hit[0]] if len(hit) else None
 
 
 class MiniWorldSimulator:
@@ -177,6 +202,7 @@ class MiniWorldSimulator:
         self._queries = (gl.GLuint * 64)()
         gl.glGenQueries(64, self._queries)
         self._samples_per_pixel: int | None = None
+        self._target_lists: list[int] = []
         self._last_collision = False
 
     # --- scene
@@ -185,7 +211,19 @@ class MiniWorldSimulator:
             raise ValueError("at most 64 target objects per scene")
         self.spec = spec
         self._env.spec = spec
+        self._env._obstacles = None
         self._env.reset()
+        # one display list per target, replayed inside its occlusion query (no Python per vertex)
+        self._env.shadow_window.switch_to()
+        if self._target_lists:
+            gl.glDeleteLists(self._target_lists[0], len(self._target_lists))
+        targets = self._env.target_entities
+        base = gl.glGenLists(max(1, len(targets)))
+        self._target_lists = [base + i for i in range(len(targets))]
+        for list_id, ent in zip(self._target_lists, targets):
+            gl.glNewList(list_id, gl.GL_COMPILE)
+            ent.render()
+            gl.glEndList()
         self.nav = NavigationGrid(spec, self.config.agent_radius, self.config.success_distance)
         # (x, z, half extent) of each target, for the view-cone cull
         self._target_xz = np.array(
@@ -327,7 +365,7 @@ class MiniWorldSimulator:
         gl.glDepthFunc(gl.GL_LEQUAL)
         for i in in_view:
             gl.glBeginQuery(gl.GL_SAMPLES_PASSED, self._queries[i])
-            targets[i].render()
+            gl.glCallList(self._target_lists[i])
             gl.glEndQuery(gl.GL_SAMPLES_PASSED)
         gl.glDepthFunc(gl.GL_LESS)
         gl.glDepthMask(gl.GL_TRUE)
