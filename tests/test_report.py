@@ -1,0 +1,157 @@
+"""evaluate() end to end on a tiny collected dataset (random x 2 seeds, topological, a tiny
+trained NOLO run) and the results folder it writes: tables, JSON, charts, maps, index.html."""
+
+import csv
+import json
+import shutil
+import subprocess
+import sys
+from html.parser import HTMLParser
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+sys.path.insert(0, str(Path(__file__).parent))
+from conftest_training import TINY_OVERRIDES  # noqa: E402
+
+from nolo.evaluation import evaluate, read_results  # noqa: E402
+from nolo.evaluation.report import write_report  # noqa: E402
+
+STEPS = 20
+
+
+def tiny_untrained_run(run_dir):
+    """A run folder holding a tiny untrained VN-Bert, written the way nolo.training writes one."""
+    import torch
+
+    from nolo.training import make_config
+    from nolo.training.checkpoint import save_checkpoint, write_config
+    from nolo.training.trainer import build_model
+
+    torch.manual_seed(0)
+    cfg = make_config("cpu", TINY_OVERRIDES + " train.labels=ground_truth")
+    model = build_model(cfg, pretrained=False)
+    run_dir.mkdir(parents=True)
+    write_config(run_dir, cfg)
+    save_checkpoint(run_dir, model, torch.optim.AdamW(model.parameters()), {"step": 0})
+    return run_dir
+
+
+@pytest.fixture(scope="module")
+def evaluated(sim, tmp_path_factory):
+    from nolo.data.collect import CollectConfig, collect_scene
+    from nolo.simulator.scenes import generate_scene
+    root = tmp_path_factory.mktemp("ds")
+    collect_scene(sim, generate_scene("apartments", 1, 1), root,
+                  CollectConfig(num_frames=120, rollouts=1, goal_views=2, episodes_per_goal=2))
+    run_dir = tiny_untrained_run(tmp_path_factory.mktemp("run") / "nolo")
+    methods = {
+        "random": [{"kind": "random", "seed": 0}, {"kind": "random", "seed": 1}],
+        "topological": {"kind": "topological", "labels": "ground_truth"},
+        "nolo": {"kind": "nolo", "run_dir": run_dir},
+    }
+    out = tmp_path_factory.mktemp("out")
+    summary = evaluate(root, methods, out, splits=["train"], max_steps=STEPS, max_episodes=2, maps=4,
+                       show_progress=False, sim=sim)
+    return root, out, summary
+
+
+def test_evaluate_runs_every_method_and_seed(evaluated):
+    root, out, summary = evaluated
+    recs = read_results(out / "results.jsonl")
+    assert summary["episodes"] == len(recs) == (2 + 1 + 1) * 2 * 2  # (seeds x methods) x protocols x episodes
+    assert {(r["method"], r["seed"]) for r in recs} == {("random", 0), ("random", 1), ("topological", 0), ("nolo", 0)}
+    nolo = [r for r in recs if r["method"] == "nolo"]
+    assert all(r["labels"] == "ground_truth" and 1 <= r["tl"] <= STEPS for r in nolo)
+    with pytest.raises(ValueError, match="no scene of split 'unseen_room'"):
+        evaluate(root, {"random": {"kind": "random"}}, out, splits=["unseen_room"])
+    with pytest.raises(ValueError, match="unknown protocol"):
+        evaluate(root, {"random": {"kind": "random"}}, out, splits=["train"], protocol="any")
+
+
+def _means(recs, method, metric):
+    """Mean over seeds of the per-seed split means (one scene here)."""
+    seeds = sorted({r["seed"] for r in recs if r["method"] == method})
+    per_seed = [np.mean([r[metric] for r in recs if r["method"] == method and r["seed"] == s]) for s in seeds]
+    return float(np.mean(per_seed)), float(np.std(per_seed))
+
+
+def test_tables_hold_the_numbers_of_the_results_file(evaluated):
+    _, out, _ = evaluated
+    recs = read_results(out / "results.jsonl")
+    for protocol in ("random", "trajectory"):
+        setting = out / f"{protocol}-visible-{STEPS}"
+        sub = [r for r in recs if r["protocol"] == protocol]
+        with (setting / "comparison.csv").open() as f:
+            rows = list(csv.reader(f))
+        header, body = rows[0], {r[0]: r for r in rows[1:]}
+        assert header[:5] == ["Method", "apartments/train SR(%)", "apartments/train SPL(%)", "apartments/train TL",
+                              "apartments/train NE"]
+        assert set(body) == {"random", "topological", "nolo"}
+        for method in body:
+            for col, metric, scale in ((1, "sr", 100), (2, "spl", 100), (3, "tl", 1), (4, "ne", 1)):
+                assert float(body[method][col]) == pytest.approx(scale * _means(sub, method, metric)[0], abs=0.006)
+        ablation = (setting / "ablation.md").read_text()
+        mean, std = _means(sub, "random", "tl")
+        assert f"{mean:.2f} ± {std:.2f}" in ablation and "| random | 2 |" in ablation
+        assert (setting / "comparison.md").read_text().startswith("| Method |")
+        for png in ("sr.png", "spl.png"):
+            assert (setting / png).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+        maps = sorted((setting / "maps").glob("*.png"))
+        assert len(maps) == 4 and all(m.stat().st_size > 10_000 for m in maps)
+    data = json.loads((out / "results.json").read_text())
+    assert len(data["episodes"]) == len(recs) and set(data["settings"]) == {f"random-visible-{STEPS}", f"trajectory-visible-{STEPS}"}
+    per_split = data["settings"][f"random-visible-{STEPS}"]["per_split"]
+    assert {r["method"] for r in per_split} == {"random", "topological", "nolo"}
+
+
+class _Refs(HTMLParser):
+    def __init__(self):
+        super().__init__()
+        self.refs, self.tables = [], 0
+
+    def handle_starttag(self, tag, attrs):
+        a = dict(attrs)
+        self.tables += tag == "table"
+        if tag in ("img", "a") and (a.get("src") or a.get("href")):
+            self.refs.append(a.get("src") or a.get("href"))
+
+
+def test_index_html_links_everything(evaluated):
+    _, out, _ = evaluated
+    page = (out / "index.html").read_text()
+    p = _Refs()
+    p.feed(page)
+    assert p.tables == 4  # two tables per setting
+    assert len([r for r in p.refs if r.endswith(".png")]) == 2 * (2 + 4)
+    for ref in p.refs:
+        assert (out / ref).is_file(), ref
+
+
+def test_report_refuses_empty_or_foreign_records(tmp_path):
+    with pytest.raises(ValueError, match="no episode results"):
+        write_report([], tmp_path)
+    with pytest.raises(ValueError, match="lack"):
+        write_report([{"method": "m"}], tmp_path)
+
+
+CHROMIUM = shutil.which("chromium") or shutil.which("chromium-browser")
+
+
+@pytest.mark.skipif(CHROMIUM is None, reason="needs Debian's chromium (apt-get install -y chromium)")
+def test_page_renders_in_headless_chromium(evaluated, tmp_path):
+    _, out, _ = evaluated
+    shot = tmp_path / "page.png"
+    proc = subprocess.run(
+        [CHROMIUM, "--headless", "--no-sandbox", "--disable-gpu", "--hide-scrollbars", f"--screenshot={shot}",
+         "--window-size=1400,2400", (out / "index.html").as_uri()],
+        capture_output=True, timeout=120,
+    )
+    assert proc.returncode == 0 and shot.is_file(), proc.stderr.decode()[-2000:]
+    import imageio.v3 as iio
+
+    img = np.asarray(iio.imread(shot))[..., :3]
+    assert img.shape[:2] == (2400, 1400)
+    # the page drew something: tables, charts and maps make many distinct colours, not a blank page
+    assert len(np.unique(img.reshape(-1, 3)[::97], axis=0)) > 50
