@@ -180,3 +180,15 @@ def test_topological_policy_follows_the_context(tiny_ds):
     assert loops.loop_closures > 0 and np.isfinite(loops.cost_to_goal[0])
     with pytest.raises(ValueError, match="N-1"):
         TopologicalPolicy().reset(frames, frames[0], actions[:-3])
+
+
+def test_a_simulator_with_other_settings_is_refused(tiny_ds, tmp_path):
+    from types import SimpleNamespace
+
+    from nolo.simulator.protocol import SimulatorConfig
+
+    scene = Dataset(tiny_ds).scene_ids()[0]
+    other = SimpleNamespace(config=SimulatorConfig(resolution=96, forward_step=0.5))
+    with pytest.raises(ValueError, match="forward_step: scene 0.25, simulator 0.5"):
+        run_evaluation(tiny_ds, {"random": {"kind": "random"}}, tmp_path / "x.jsonl", [scene], max_episodes=1,
+                       show_progress=False, sim=other)

@@ -234,9 +234,20 @@ def _get_policy(method: str, spec: dict):
     return policies[key]
 
 
+def check_simulator(sim, scene: SceneRecord) -> None:
+    """A given simulator must move and judge success like the one that made the episodes."""
+    saved = scene.meta.get("simulator", {})
+    cfg = asdict(sim.config)
+    differ = [f"{k}: scene {saved[k]}, simulator {cfg[k]}" for k in cfg if k != "resolution" and k in saved and saved[k] != cfg[k]]
+    if differ:
+        raise ValueError(f"simulator settings differ from scene {scene.scene_id}'s: {'; '.join(differ)}")
+
+
 def run_chunk(task: dict, sim=None) -> list[dict]:
     """Run the episodes of one (method, seed, scene, protocol) chunk, appending each result."""
     scene = SceneRecord(task["scene_dir"])
+    if sim is not None:
+        check_simulator(sim, scene)
     sim = sim if sim is not None else _get_sim(scene)
     _prepare_scene(sim, scene)
     spec = task["spec"]
