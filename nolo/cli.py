@@ -18,6 +18,12 @@ def _fail(message: str) -> None:
     raise typer.Exit(2)
 
 
+def _cpu_count() -> int:
+    import os
+
+    return len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
+
+
 def _scene_ids(family: str, split: str, scenes: list[str] | None, limit: int | None) -> list[str]:
     from nolo.simulator.scenes import parse_scene_id, scene_id, split_scenes
 
@@ -41,7 +47,7 @@ def collect(
     frames: int = typer.Option(900, help="Frames per context video."),
     rollouts: int = typer.Option(5, help="Collector rollouts per scene (best one kept)."),
     episodes: int = typer.Option(10, help="Evaluation episodes per goal object and protocol."),
-    workers: int = typer.Option(2, help="Parallel worker processes."),
+    workers: int = typer.Option(0, help="Parallel worker processes (0: one per CPU core)."),
     seed: int = typer.Option(0, help="Base seed."),
 ) -> None:
     """Collect context videos, goal images and evaluation episodes (resumable)."""
@@ -55,7 +61,7 @@ def collect(
         sim_cfg = SimulatorConfig(resolution=resolution)
         cfg = CollectConfig(num_frames=frames, rollouts=rollouts, episodes_per_goal=episodes, seed=seed)
         t0 = time.time()
-        stats = run_collect(ids, out, sim_cfg, cfg, workers=workers)
+        stats = run_collect(ids, out, sim_cfg, cfg, workers=workers or _cpu_count())
     except (ValueError, DatasetError) as exc:
         _fail(str(exc))
     done = [s for s in stats if not s.skipped]
@@ -146,7 +152,7 @@ def map_(
 def demo(
     out: Path = typer.Option(Path("demo"), "--out", "-o", help="Folder for the demo's dataset and pictures."),
     resolution: int = typer.Option(224, help="Frame size in pixels."),
-    workers: int = typer.Option(2, help="Parallel worker processes."),
+    workers: int = typer.Option(0, help="Parallel worker processes (0: one per CPU core)."),
 ) -> None:
     """The main job on the embedded simulator: collect a small split and write its pictures."""
     from nolo.data.collect import CollectConfig
@@ -157,7 +163,7 @@ def demo(
 
     t0 = time.time()
     typer.echo(f"[demo] collecting {len(DEMO_SCENES)} scenes at {resolution} px into {out / 'dataset'}")
-    run_collect(list(DEMO_SCENES), out / "dataset", SimulatorConfig(resolution=resolution), CollectConfig(), workers=workers)
+    run_collect(list(DEMO_SCENES), out / "dataset", SimulatorConfig(resolution=resolution), CollectConfig(), workers=workers or _cpu_count())
     ds = Dataset(out / "dataset")
     for sc in ds.scenes():
         write_scene_pictures(sc, out / "pictures")

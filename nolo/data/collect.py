@@ -378,8 +378,23 @@ def collect_scene(sim, spec, out_root: str | os.PathLike, cfg: CollectConfig, pr
 _worker_sim = None
 
 
-def _worker_init(sim_config: dict) -> None:
+def _die_with_parent() -> None:
+    """Linux: a worker is sent SIGTERM when the collecting process dies, instead of running on."""
+    import ctypes
+    import signal
+    import sys
+
+    if sys.platform.startswith("linux"):
+        try:
+            ctypes.CDLL("libc.so.6", use_errno=True).prctl(1, int(signal.SIGTERM))  # PR_SET_PDEATHSIG
+        except OSError:
+            pass
+
+
+def _worker_init(sim_config: dict, in_subprocess: bool = False) -> None:
     global _worker_sim
+    if in_subprocess:
+        _die_with_parent()
     from nolo.simulator.miniworld_backend import MiniWorldSimulator
 
     _worker_sim = MiniWorldSimulator(SimulatorConfig(**sim_config))
@@ -436,7 +451,7 @@ def collect(
             import multiprocessing as mp
 
             with ProcessPoolExecutor(
-                max_workers=workers, mp_context=mp.get_context("spawn"), initializer=_worker_init, initargs=(asdict(sim_config),)
+                max_workers=workers, mp_context=mp.get_context("spawn"), initializer=_worker_init, initargs=(asdict(sim_config), True)
             ) as pool:
                 futures = [pool.submit(_worker_collect, sid, str(out_root), asdict(cfg)) for sid in todo]
                 for fut in as_completed(futures):
