@@ -31,7 +31,7 @@ def first_run(sim, tiny_ds, tmp_path_factory):
     out = tmp_path_factory.mktemp("evalres") / "results.jsonl"
     scene = Dataset(tiny_ds).scene_ids()[0]
     records = run_evaluation(tiny_ds, METHODS, out, [scene], cfg=RunConfig(max_steps=30), max_episodes=2,
-                             chunk_size=1, show_progress=False, sim=sim)
+                             show_progress=False, sim=sim)
     return out, records
 
 

@@ -47,7 +47,7 @@ def evaluate(
     max_steps: int = MAX_STEPS,
     workers: int = 1,
     max_episodes: int | None = None,
-    chunk_size: int = 5,
+    chunk_size: int | None = None,
     maps: int = 6,
     show_progress: bool = True,
     sim=None,

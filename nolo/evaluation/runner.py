@@ -8,9 +8,8 @@ the paper's). Two success conventions, recorded with every result:
 * "stop" (Habitat): the episode ends only at STOP (or the budget) and succeeds only when the
   agent stopped where the goal is visible within 1 m.
 
-Work is split into chunks of episodes of one (method, scene, protocol); worker processes
-(spawn context, one simulator each, policies and context encodings cached per worker) run
-them; each finished episode is appended to the results file as one whole line (a single
+Work is split into tasks, one per (method, seed, scene); worker processes (spawn context,
+one simulator each, policies and context encodings cached per worker) run them; each finished episode is appended to the results file as one whole line (a single
 O_APPEND write), so a killed run loses at most the episodes in progress, and a rerun skips
 every (method, seed, protocol, success mode, episode) already in the file.
 """
@@ -22,7 +21,7 @@ import json
 import math
 import os
 import time
-from concurrent.futures import ProcessPoolExecutor, as_completed
+from concurrent.futures import ProcessPoolExecutor
 from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
@@ -189,9 +188,10 @@ def _jsonable(o):
 _state: dict[str, Any] = {}
 
 
-def _worker_init() -> None:
+def _worker_init(progress=None) -> None:
     # torch (when a policy needs it) sets its own thread count: NoloPolicy(num_threads=1)
     _state.clear()
+    _state["progress"] = progress
 
 
 def _get_sim(scene: SceneRecord):
@@ -243,8 +243,9 @@ def check_simulator(sim, scene: SceneRecord) -> None:
         raise ValueError(f"simulator settings differ from scene {scene.scene_id}'s: {'; '.join(differ)}")
 
 
-def run_chunk(task: dict, sim=None) -> list[dict]:
-    """Run the episodes of one (method, seed, scene, protocol) chunk, appending each result."""
+def run_chunk(task: dict, sim=None, progress=None) -> list[dict]:
+    """Run one task's episodes (one method, seed and scene; its protocols in turn), appending
+    each result to the results file as it finishes. `progress(n)` is told of every episode."""
     scene = SceneRecord(task["scene_dir"])
     if sim is not None:
         check_simulator(sim, scene)
@@ -254,21 +255,32 @@ def run_chunk(task: dict, sim=None) -> list[dict]:
     policy = _get_policy(task["method"], spec)
     frames, actions = _context(scene, task["labels"])
     cfg = RunConfig(**task["run"])
-    wanted = set(task["episode_ids"])
+    queue = _state.get("progress") if progress is None else None
     out = []
-    for ep in scene.episodes(task["protocol"]):
-        if ep.episode_id not in wanted:
-            continue
-        rec = run_episode(sim, policy, scene, ep, frames, actions, cfg, seed=int(task["seed"]))
-        rec = {"method": task["method"], "seed": int(task["seed"]), "labels": task["labels"], "spec": spec, **rec}
-        append_result(task["results"], rec)
-        out.append(rec)
+    for protocol, ids in task["episodes"].items():
+        wanted = set(ids)
+        for ep in scene.episodes(protocol):
+            if ep.episode_id not in wanted:
+                continue
+            rec = run_episode(sim, policy, scene, ep, frames, actions, cfg, seed=int(task["seed"]))
+            rec = {"method": task["method"], "seed": int(task["seed"]), "labels": task["labels"], "spec": spec, **rec}
+            append_result(task["results"], rec)
+            out.append(rec)
+            if progress is not None:
+                progress(1)
+            elif queue is not None:
+                queue.put(1)
     return out
 
 
 def plan_tasks(dataset_root, methods: dict[str, Any], results_path: Path, scene_ids: list[str],
-               protocols: tuple[str, ...], cfg: RunConfig, chunk_size: int, max_episodes: int | None) -> tuple[list[dict], int]:
-    """The chunks still to run and the number of episodes already in the results file."""
+               protocols: tuple[str, ...], cfg: RunConfig, chunk_size: int | None, max_episodes: int | None) -> tuple[list[dict], int]:
+    """The tasks still to run and the number of episodes already in the results file.
+
+    A task is one (method, seed, scene) with all its remaining episodes of every protocol, so a
+    worker loads the scene and encodes its context once; `chunk_size` splits it further (more
+    parallelism for few scenes, at the cost of encoding a context once per chunk).
+    """
     ds = Dataset(dataset_root)
     existing = read_results(results_path)
     done = {result_key(r) for r in existing}
@@ -287,15 +299,20 @@ def plan_tasks(dataset_root, methods: dict[str, Any], results_path: Path, scene_
                 scene = ds.scene(sid)
                 if labels and labels != "ground_truth" and not scene.has_labels(labels):
                     raise ValueError(f"method {method!r} needs labels {labels!r}, missing for scene {sid} (run `nolo label`)")
+                todo = []
                 for protocol in protocols:
                     eps = scene.episodes(protocol)[: max_episodes if max_episodes else None]
-                    todo = [e.episode_id for e in eps
+                    left = [(protocol, e.episode_id) for e in eps
                             if (method, seed, protocol, cfg.success, cfg.max_steps, e.episode_id) not in done]
-                    skipped += len(eps) - len(todo)
-                    for i in range(0, len(todo), chunk_size):
-                        tasks.append({"method": method, "seed": seed, "spec": spec, "labels": labels,
-                                      "scene_dir": str(scene.path), "protocol": protocol, "episode_ids": todo[i : i + chunk_size],
-                                      "run": asdict(cfg), "results": str(results_path)})
+                    skipped += len(eps) - len(left)
+                    todo += left
+                size = chunk_size or len(todo) or 1
+                for i in range(0, len(todo), size):
+                    episodes: dict[str, list[str]] = {}
+                    for protocol, eid in todo[i : i + size]:
+                        episodes.setdefault(protocol, []).append(eid)
+                    tasks.append({"method": method, "seed": seed, "spec": spec, "labels": labels, "scene_dir": str(scene.path),
+                                  "episodes": episodes, "run": asdict(cfg), "results": str(results_path)})
     return tasks, skipped
 
 
@@ -331,11 +348,13 @@ def make_policy_check(name: str, spec: dict) -> None:
 
 
 def run_evaluation(dataset_root, methods: dict[str, Any], results_path, scene_ids: list[str],
-                   protocols=PROTOCOLS, cfg: RunConfig | None = None, workers: int = 1, chunk_size: int = 5,
+                   protocols=PROTOCOLS, cfg: RunConfig | None = None, workers: int = 1, chunk_size: int | None = None,
                    max_episodes: int | None = None, show_progress: bool = True, sim=None) -> list[dict]:
     """Run every method on every episode not yet in `results_path`; return all its records.
 
-    `sim`: a simulator to use in this process when workers <= 1 (else each worker makes one).
+    methods: {name: spec or [spec per training seed]} (see policies.make_policy).
+    max_episodes: the first n episodes of each protocol per scene (quick runs).
+    sim: a simulator to use in this process when workers <= 1 (else each worker makes one).
     """
     from tqdm import tqdm
 
@@ -347,25 +366,43 @@ def run_evaluation(dataset_root, methods: dict[str, Any], results_path, scene_id
         raise ValueError(f"unknown start protocol {bad or protocols!r}; choose from {', '.join(PROTOCOLS)}")
     if workers < 1:
         raise ValueError(f"workers must be >= 1, got {workers}")
+    if chunk_size is not None and chunk_size < 1:
+        raise ValueError(f"chunk_size must be >= 1 or None, got {chunk_size}")
     results_path = Path(results_path)
     results_path.parent.mkdir(parents=True, exist_ok=True)
     repair_results(results_path)
     tasks, skipped = plan_tasks(dataset_root, methods, results_path, scene_ids, protocols, cfg, chunk_size, max_episodes)
-    total = skipped + sum(len(t["episode_ids"]) for t in tasks)
+    total = skipped + sum(len(ids) for t in tasks for ids in t["episodes"].values())
     bar = tqdm(total=total, initial=skipped, desc="evaluate", unit="ep", disable=not show_progress)
     try:
         if workers <= 1:
             if sim is None:
                 _worker_init()
             for t in tasks:
-                bar.update(len(run_chunk(t, sim=sim)))
+                run_chunk(t, sim=sim, progress=bar.update)
         else:
             import multiprocessing as mp
+            import queue as queue_mod
 
-            with ProcessPoolExecutor(max_workers=workers, mp_context=mp.get_context("spawn"), initializer=_worker_init) as pool:
+            ctx = mp.get_context("spawn")
+            progress = ctx.Queue()
+            with ProcessPoolExecutor(max_workers=min(workers, len(tasks) or 1), mp_context=ctx,
+                                     initializer=_worker_init, initargs=(progress,)) as pool:
                 futures = [pool.submit(run_chunk, t) for t in tasks]
-                for fut in as_completed(futures):
-                    bar.update(len(fut.result()))
+                pending = set(futures)
+                while pending:
+                    try:
+                        bar.update(progress.get(timeout=0.5))
+                    except queue_mod.Empty:
+                        pass
+                    for fut in [f for f in pending if f.done()]:
+                        pending.discard(fut)
+                        fut.result()  # a worker's error stops the run here
+                while True:  # the last counts may still be in the queue
+                    try:
+                        bar.update(progress.get(timeout=0.1))
+                    except queue_mod.Empty:
+                        break
     finally:
         bar.close()
     return read_results(results_path)
