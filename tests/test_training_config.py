@@ -55,3 +55,22 @@ def test_json_round_trip_and_differences():
     assert config_differences(d, other.to_dict()) == ["model.hidden: saved 64, given 128"]
     with pytest.raises(ValueError, match="unknown train settings: bogus"):
         Config.from_dict({"model": d["model"], "train": {**d["train"], "bogus": 1}})
+
+
+def test_weight_decay_applies_to_weight_matrices_only():
+    from nolo.model.vn_bert import VNBert
+    from nolo.training.trainer import parameter_groups
+
+    cfg = make_config("cpu", "model.hidden=32 model.n_heads=2 model.visual_encoder=random model.goal_encoder=random")
+    model = VNBert(cfg.model)
+    decay, no_decay = parameter_groups(model, 0.1)
+    assert decay["weight_decay"] == 0.1 and no_decay["weight_decay"] == 0.0
+    names = {id(p): n for n, p in model.named_parameters()}
+    d = {names[id(p)] for p in decay["params"]}
+    nd = {names[id(p)] for p in no_decay["params"]}
+    trainable = {n for n, p in model.named_parameters() if p.requires_grad}
+    assert d | nd == trainable and not d & nd  # every trainable tensor exactly once, the target Q head in neither
+    assert not any(n.startswith("q_target") for n in d | nd)
+    assert "q_head.0.weight" in d and "utility_head.net.0.parametrizations.weight.original" in d
+    assert "action_embed.weight" in nd and "q_head.0.bias" in nd and "sa_ln.weight" in nd
+    assert all(model.get_parameter(n).ndim >= 2 for n in d)
