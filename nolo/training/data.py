@@ -83,6 +83,7 @@ class TrainingData:
     def __init__(self, cfg: Config, dataset_root: str | os.PathLike, log=print):
         m, t = cfg.model, cfg.train
         self.cfg = cfg
+        self.log = log
         self.dataset = Dataset(dataset_root)
         scenes = self.dataset.scenes(t.family, t.split)
         if not scenes:
@@ -124,6 +125,7 @@ class TrainingData:
         path = self.cache.path(scene.scene_id, name, m.image_size, weights)
         encoder = None
         if not path.is_file():
+            self.log(f"encoding {scene.num_frames} frames of {scene.scene_id} with {name} at {m.image_size} px (cached for later runs)")
             if self._goal_encoder is None or self._goal_encoder.name != name:
                 self._goal_encoder = build_goal_encoder(name, weights)
             encoder = self._goal_encoder

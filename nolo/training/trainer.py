@@ -174,6 +174,9 @@ class Trainer:
         if ckpt is not None:
             state = load_checkpoint(ckpt, self.model, self.opt, self.rank)
             self.step = int(state["step"])
+            scenes = [sd.scene_id for sd in self.data.scenes]
+            if state.get("scenes", scenes) != scenes:
+                self._log_line("note: the training scenes changed since the checkpoint; the data order will differ")
             self.sampler.set_state(state["sampler"])
             torch.set_rng_state(state["torch_rng"])
             if self.device.type == "cuda" and state["cuda_rng"]:
@@ -257,7 +260,7 @@ class Trainer:
         if self.world > 1:
             dist.barrier()
         if self.is_main:
-            save_checkpoint(self.run_dir, self.model, self.opt, {"step": self.step, "world_size": self.world})
+            save_checkpoint(self.run_dir, self.model, self.opt, {"step": self.step, "world_size": self.world, "scenes": [sd.scene_id for sd in self.data.scenes]})
         if self.world > 1:
             dist.barrier()
 
