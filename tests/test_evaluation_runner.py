@@ -192,3 +192,14 @@ def test_a_simulator_with_other_settings_is_refused(tiny_ds, tmp_path):
     with pytest.raises(ValueError, match="forward_step: scene 0.25, simulator 0.5"):
         run_evaluation(tiny_ds, {"random": {"kind": "random"}}, tmp_path / "x.jsonl", [scene], max_episodes=1,
                        show_progress=False, sim=other)
+
+
+def test_pixels_labels_let_the_policy_label_the_video(sim, tiny_ds, tmp_path):
+    from nolo.evaluation import runner
+
+    scene = Dataset(tiny_ds).scene_ids()[0]
+    recs = run_evaluation(tiny_ds, {"topo-px": {"kind": "topological", "labels": "pixels"}}, tmp_path / "x.jsonl", [scene],
+                          protocols=("random",), cfg=RunConfig(max_steps=5), max_episodes=1, show_progress=False, sim=sim)
+    assert len(recs) == 1 and recs[0]["labels"] is None and 1 <= recs[0]["tl"] <= 5
+    (policy,) = [p for (name, _), p in runner._state["policies"].items() if name == "topo-px"]
+    assert policy.features is not None and len(policy.edges_action) >= 1  # a graph built from pseudo labels

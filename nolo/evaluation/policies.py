@@ -78,7 +78,11 @@ def make_policy(spec: dict[str, Any]):
 
 def labels_for(spec: dict[str, Any]) -> str | None:
     """Which context labels the runner passes to the method: spec["labels"], else the trained
-    run's own label source for nolo, else "dis" pseudo labels; None for policies that need none."""
+    run's own label source for nolo, else "dis" pseudo labels; None for policies that need none.
+    "pixels" passes none either: the policy labels the video from its pixels itself (as a
+    deployed robot would), once per scene and worker."""
+    if spec.get("labels") == "pixels":
+        return None
     if spec.get("labels"):
         return str(spec["labels"])
     kind = spec.get("kind")
