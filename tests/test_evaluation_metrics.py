@@ -71,3 +71,22 @@ def test_mean_and_std_over_seeds():
 def test_records_missing_a_metric_are_refused():
     with pytest.raises(ValueError, match="lacks spl"):
         aggregate([{"method": "m", "seed": 0, "split": "s", "scene_id": "a", "sr": 1, "tl": 3, "ne": 0, "episode_id": "e1"}])
+
+
+def test_parse_methods_for_the_command_line(tmp_path):
+    from nolo.evaluation import parse_methods
+
+    got = parse_methods(["random=random", "nolo=nolo:run_dir=runs/s0,epsilon=0.9", "nolo=nolo:run_dir=runs/s1,labels=pixels",
+                         "topo=topological:stop_at_goal=false,loop_threshold=0.95"])
+    assert got == {
+        "random": [{"kind": "random"}],
+        "nolo": [{"kind": "nolo", "run_dir": "runs/s0", "epsilon": 0.9}, {"kind": "nolo", "run_dir": "runs/s1", "labels": "pixels"}],
+        "topo": [{"kind": "topological", "stop_at_goal": False, "loop_threshold": 0.95}],
+    }
+    f = tmp_path / "methods.json"
+    f.write_text('{"gpt": {"kind": "lmm", "model": "gpt-4o"}, "r": [{"kind": "random", "seed": 0}, {"kind": "random", "seed": 1}]}')
+    assert parse_methods([str(f)]) == {"gpt": [{"kind": "lmm", "model": "gpt-4o"}], "r": [{"kind": "random", "seed": 0}, {"kind": "random", "seed": 1}]}
+    for bad, msg in ((["nolo"], "expected NAME=KIND"), (["n=nolo:run_dir"], "expected key=value"), ([], "no method"),
+                     ([str(tmp_path / "none.json")], "not found")):
+        with pytest.raises(ValueError, match=msg):
+            parse_methods(bad)
