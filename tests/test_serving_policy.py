@@ -148,3 +148,18 @@ def test_bad_input_is_a_one_line_error(run, tmp_path):
         NoloPolicy(run_dir, beta=1.5)
     with pytest.raises(ValueError, match="not a training run folder"):
         NoloPolicy(tmp_path)
+
+
+def test_unstick_turns_after_a_blocked_forward(run):
+    root, run_dir = run
+    scene = Dataset(root).scenes()[0]
+    frames, actions = scene.frames(), scene.actions
+    plain, unstick = NoloPolicy(run_dir, stop_threshold=1.0), NoloPolicy(run_dir, stop_threshold=1.0, unstick=True)
+    for p in (plain, unstick):
+        p.reset(frames, frames[-1], actions)
+        p._decide = lambda obs: int(Action.MOVE_FORWARD)  # a policy that always walks ahead
+    wall = frames[3]
+    assert [plain.act(wall) for _ in range(4)] == [Action.MOVE_FORWARD] * 4
+    got = [unstick.act(wall) for _ in range(4)]
+    assert got[0] == Action.MOVE_FORWARD and all(a in (Action.TURN_LEFT, Action.TURN_RIGHT) for a in got[1::2])
+    assert unstick.act(frames[10]) == Action.MOVE_FORWARD  # the view changed: no longer blocked

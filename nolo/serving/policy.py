@@ -13,6 +13,8 @@ A^beta = {a : pi(a) / max pi > beta} (beta = 0.5); with probability epsilon (0.9
 allowed action with the highest Q, otherwise a uniformly random allowed one; the chosen
 semantic action runs for its repeat count; STOP as soon as the termination head's stop
 probability exceeds `stop_threshold`. Frames of any resolution are resized to the model's.
+`unstick=True` adds the authors' RoboTHOR rule (not in the paper): when a MoveForward left
+the frame unchanged (blocked) and would be repeated, a random turn is taken instead.
 """
 
 from __future__ import annotations
@@ -81,7 +83,8 @@ class NoloPolicy:
     name = "nolo"
 
     def __init__(self, run_dir: str | os.PathLike, device: str = "cpu", beta: float = 0.5, epsilon: float = 0.999,
-                 stop_threshold: float = 0.5, seed: int = 0, label_backend: str = "dis", num_threads: int | None = 1):
+                 stop_threshold: float = 0.5, seed: int = 0, label_backend: str = "dis", num_threads: int | None = 1,
+                 unstick: bool = False):
         from nolo.training.inference import NavigationPolicy
 
         if not 0.0 <= beta < 1.0:
@@ -95,6 +98,8 @@ class NoloPolicy:
         self.model, self.cfg, self.device = self._net.model, self._net.cfg, self._net.device
         self.beta, self.epsilon, self.stop_threshold = float(beta), float(epsilon), float(stop_threshold)
         self.label_backend = label_backend
+        self.unstick = bool(unstick)
+        self._last_obs, self._last_action = None, None
         self.seed = int(seed)
         self.rng = np.random.default_rng(seed)
         self._cache: OrderedDict[str, object] = OrderedDict()
@@ -138,19 +143,30 @@ class NoloPolicy:
         g = resize_frames(goal[None], self.cfg.model.image_size).to(self.device)
         self.goal = encode_frames(self._net.goal_encoder, g)
         self._pending = []
+        self._last_obs, self._last_action = None, None
         if seed is not None:
             self.rng = np.random.default_rng(seed)
 
-    @torch.no_grad()
     def act(self, observation) -> int:
         """The next primitive action for an RGB observation (any resolution)."""
         if self.memory is None:
             raise ValueError("call reset(context, goal_image) before act()")
-        if self._pending:
-            return self._pending.pop()
+        obs = load_image(observation)
+        blocked = (self.unstick and self._last_action == Action.MOVE_FORWARD and self._last_obs is not None
+                   and self._last_obs.shape == obs.shape
+                   and float(np.abs(self._last_obs.astype(np.int16) - obs).mean()) < 1.0)
+        action = self._pending.pop() if self._pending else self._decide(obs)
+        if blocked and action == Action.MOVE_FORWARD:
+            # the authors' rule: a failed move that would repeat becomes a random other action
+            self._pending = []
+            action = int(Action.TURN_LEFT if self.rng.random() < 0.5 else Action.TURN_RIGHT)
+        self._last_obs, self._last_action = obs, action
+        return action
+
+    @torch.no_grad()
+    def _decide(self, obs: np.ndarray) -> int:
         from nolo.model.vn_bert import allowed_actions
 
-        obs = load_image(observation)
         emb = self.model.embed_frames(self._net._visual_inputs(obs[None]))
         out = self.model.step(self.memory, self.state, emb, self.goal)
         self.state = out.state
