@@ -62,6 +62,8 @@ def test_evaluate_runs_every_method_and_seed(evaluated):
     recs = read_results(out / "results.jsonl")
     assert summary["episodes"] == len(recs) == (2 + 1 + 1) * 2 * 2  # (seeds x methods) x protocols x episodes
     assert {(r["method"], r["seed"]) for r in recs} == {("random", 0), ("random", 1), ("topological", 0), ("nolo", 0)}
+    made = json.loads((out / "evaluation.json").read_text())
+    assert made["episodes"] == len(recs) and made["max_steps"] == STEPS and len(made["methods"]["random"]) == 2
     nolo = [r for r in recs if r["method"] == "nolo"]
     assert all(r["labels"] == "ground_truth" and 1 <= r["tl"] <= STEPS for r in nolo)
     with pytest.raises(ValueError, match="no scene of split 'unseen_room'"):

@@ -9,7 +9,8 @@ from typing import Any
 
 from nolo.data.dataset import Dataset
 from nolo.evaluation.report import write_report
-from nolo.evaluation.runner import MAX_STEPS, PROTOCOLS, RunConfig, read_results, run_evaluation
+from nolo.evaluation.runner import MAX_STEPS, PROTOCOLS, RunConfig, normalise_methods, read_results, run_evaluation
+from nolo.fileio import write_json
 
 TEST_SPLITS = ("unseen_layout", "unseen_room", "test")
 
@@ -125,4 +126,10 @@ def evaluate(
                if r["method"] in names and r["scene_id"] in scenes and r["protocol"] in protocols
                and r["success_mode"] == success and int(r["max_steps"]) == int(max_steps)]
     index = write_report(records, out_dir, dataset_root=dataset_root, maps=maps)
+    # what this report was made from, beside it
+    write_json(out_dir / "evaluation.json", {
+        "dataset_root": str(dataset_root), "methods": normalise_methods(methods), "scenes": scenes,
+        "protocols": list(protocols), "success": success, "max_steps": int(max_steps), "max_episodes": max_episodes,
+        "episodes": len(records),
+    })
     return {"results": str(results), "index": str(index), "episodes": len(records), "scenes": scenes}
