@@ -76,9 +76,9 @@ def label(
     path: Path = typer.Argument(..., help="A dataset folder, one scene folder, or any video file."),
     backend: str = typer.Option("dis", help="dis, farneback, raft_small, raft_large, orb or sift."),
     overwrite: bool = typer.Option(False, help="Relabel scenes that already have valid labels."),
-    name: Optional[str] = typer.Option(None, help="Label set name (default: the backend's); scenes get labels/<name>.json."),
-    weights: Optional[Path] = typer.Option(None, help="Local weights file for a learned flow backend (raft_small, raft_large)."),
-    width: Optional[int] = typer.Option(None, help="Working width in pixels for the decision rule (default: the backend's)."),
+    name: str | None = typer.Option(None, help="Label set name (default: the backend's); scenes get labels/<name>.json."),
+    weights: Path | None = typer.Option(None, help="Local weights file for a learned flow backend (raft_small, raft_large)."),
+    width: int | None = typer.Option(None, help="Working width in pixels for the decision rule (default: the backend's)."),
 ) -> None:
     """Label pseudo actions between adjacent frames from the pixels alone (resumable)."""
     from nolo.data.dataset import DatasetError
