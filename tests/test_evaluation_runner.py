@@ -203,3 +203,35 @@ def test_pixels_labels_let_the_policy_label_the_video(sim, tiny_ds, tmp_path):
     assert len(recs) == 1 and recs[0]["labels"] is None and 1 <= recs[0]["tl"] <= 5
     (policy,) = [p for (name, _), p in runner._state["policies"].items() if name == "topo-px"]
     assert policy.features is not None and len(policy.edges_action) >= 1  # a graph built from pseudo labels
+
+
+def test_a_killed_process_resumes_where_it_stopped(sim, tiny_ds, tmp_path):
+    import os
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    scene = Dataset(tiny_ds).scene_ids()[0]
+    out = tmp_path / "killed.jsonl"
+    script = (
+        "from nolo.evaluation.runner import RunConfig, run_evaluation\n"
+        f"run_evaluation({str(tiny_ds)!r}, {{'random': {{'kind': 'random', 'seed': 9}}}}, {str(out)!r}, [{scene!r}],"
+        " cfg=RunConfig(max_steps=60), show_progress=False)\n"
+    )
+    proc = subprocess.Popen([sys.executable, "-c", script])
+    try:
+        deadline = time.time() + 120
+        while time.time() < deadline and (not out.exists() or len(out.read_bytes().splitlines()) < 2):
+            time.sleep(0.05)
+        os.kill(proc.pid, signal.SIGKILL)
+    finally:
+        proc.wait()
+    partial = read_results(out)
+    total = sum(len(Dataset(tiny_ds).scene(scene).episodes(p)) for p in ("random", "trajectory"))
+    assert 2 <= len(partial) < total  # killed in the middle
+    resumed = run_evaluation(tiny_ds, {"random": {"kind": "random", "seed": 9}}, out, [scene], cfg=RunConfig(max_steps=60),
+                             show_progress=False, sim=sim)
+    keys = [result_key(r) for r in resumed]
+    assert len(keys) == len(set(keys)) == total
+    assert [result_key(r) for r in resumed[: len(partial)]] == [result_key(r) for r in partial]
