@@ -20,6 +20,7 @@ import hashlib
 import json
 import math
 import os
+import sys
 import time
 from concurrent.futures import ProcessPoolExecutor
 from dataclasses import asdict, dataclass
@@ -188,8 +189,17 @@ def _jsonable(o):
 _state: dict[str, Any] = {}
 
 
-def _worker_init(progress=None) -> None:
+def _worker_init(progress=None, in_subprocess: bool = False) -> None:
     # torch (when a policy needs it) sets its own thread count: NoloPolicy(num_threads=1)
+    if in_subprocess and sys.platform.startswith("linux"):
+        # a worker gets SIGTERM when the evaluating process dies, instead of running on
+        import ctypes
+        import signal
+
+        try:
+            ctypes.CDLL("libc.so.6", use_errno=True).prctl(1, int(signal.SIGTERM))  # PR_SET_PDEATHSIG
+        except OSError:
+            pass
     _state.clear()
     _state["progress"] = progress
 
@@ -387,7 +397,7 @@ def run_evaluation(dataset_root, methods: dict[str, Any], results_path, scene_id
             ctx = mp.get_context("spawn")
             progress = ctx.Queue()
             with ProcessPoolExecutor(max_workers=min(workers, len(tasks) or 1), mp_context=ctx,
-                                     initializer=_worker_init, initargs=(progress,)) as pool:
+                                     initializer=_worker_init, initargs=(progress, True)) as pool:
                 futures = [pool.submit(run_chunk, t) for t in tasks]
                 pending = set(futures)
                 while pending:
