@@ -163,3 +163,20 @@ def test_unstick_turns_after_a_blocked_forward(run):
     got = [unstick.act(wall) for _ in range(4)]
     assert got[0] == Action.MOVE_FORWARD and all(a in (Action.TURN_LEFT, Action.TURN_RIGHT) for a in got[1::2])
     assert unstick.act(frames[10]) == Action.MOVE_FORWARD  # the view changed: no longer blocked
+
+
+def test_a_context_file_seen_before_is_not_decoded_again(run, monkeypatch):
+    import nolo.data.video as video
+
+    root, run_dir = run
+    scene = Dataset(root).scenes()[0]
+    frames = scene.frames()
+    decodes = []
+    original = video.read_video
+    monkeypatch.setattr(video, "read_video", lambda p: decodes.append(p) or original(p))
+    policy = NoloPolicy(run_dir)
+    policy.reset(scene.video_path, frames[-1], scene.actions)
+    policy.reset(scene.video_path, frames[3], scene.actions)
+    assert len(decodes) == 1 and policy.context_encodings == 1
+    policy.reset(scene.video_path, frames[3], scene.actions[::-1].copy())  # other labels: a new context
+    assert policy.context_encodings == 2

@@ -103,6 +103,7 @@ class NoloPolicy:
         self.seed = int(seed)
         self.rng = np.random.default_rng(seed)
         self._cache: OrderedDict[str, object] = OrderedDict()
+        self._file_keys: dict[tuple, str] = {}
         self.context_encodings = 0  # how many times a context video went through the SA layers
         self.memory = None
         self.state = None
@@ -117,10 +118,21 @@ class NoloPolicy:
         """Start an episode: a context video (path or (N, H, W, 3) frames), a goal image (path or
         array), optionally the context's primitive actions (N-1,) (else pseudo-labelled from the
         pixels with `label_backend`), optionally a seed for the exploration draws."""
-        frames = load_video(context)
         goal = load_image(goal_image)
-        key = _digest(frames) if context_actions is None else _digest(frames, np.asarray(context_actions, dtype=np.int64))
-        memory = self._cache.get(key)
+        labels_key = "" if context_actions is None else _digest(np.asarray(context_actions, dtype=np.int64))
+        file_key = None
+        if isinstance(context, (str, os.PathLike)) and Path(context).is_file():
+            # a file seen before (same size and modification time) is not decoded again
+            st = Path(context).stat()
+            file_key = (str(Path(context).resolve()), st.st_size, st.st_mtime_ns, labels_key)
+        key = self._file_keys.get(file_key) if file_key else None
+        memory = self._cache.get(key) if key else None
+        if memory is None:
+            frames = load_video(context)
+            key = _digest(frames) + labels_key
+            if file_key:
+                self._file_keys[file_key] = key
+            memory = self._cache.get(key)
         if memory is None:
             if context_actions is None:
                 from nolo.labeling import label_video
