@@ -124,6 +124,17 @@ def test_success_conventions(sim, tiny_ds):
     with pytest.raises(ValueError, match="not a primitive action"):
         run_episode(sim, Scripted([7]), scene, far, frames, None, RunConfig(max_steps=5))
 
+    class Minimal:  # the smallest protocol: reset(context, goal) and act(frame)
+        def reset(self, context_frames, goal_image):
+            self.seen = (context_frames.shape, goal_image.shape)
+
+        def act(self, observation):
+            return int(Action.TURN_LEFT)
+
+    m = Minimal()
+    r = run_episode(sim, m, scene, far, frames, scene.actions, RunConfig(max_steps=4))
+    assert r["tl"] == 4 and r["path_length"] == 0.0 and m.seen[0] == frames.shape and m.seen[1][2] == 3
+
 
 def test_parallel_workers_match_one_process(sim, tiny_ds, first_run, tmp_path):
     _, records = first_run

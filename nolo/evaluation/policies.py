@@ -4,7 +4,8 @@ that builds any method from a JSON-able spec (so worker processes can rebuild it
     policy.reset(context_frames, goal_image, context_actions=None, seed=None)   # per episode
     action = policy.act(observation_frame)                                    # primitive code
 
-`context_actions` are the context video's primitive action labels (pseudo labels, or the
+The minimal protocol is reset(context_frames, goal_image): the runner passes the keyword
+arguments only to policies whose reset accepts them. `context_actions` are the context video's primitive action labels (pseudo labels, or the
 ground truth for an oracle); `seed` makes every random draw of an episode reproducible no
 matter which worker runs it.
 """

@@ -59,6 +59,21 @@ def episode_seed(episode_id: str, seed: int) -> int:
     return int.from_bytes(hashlib.blake2b(f"{episode_id}/{seed}".encode(), digest_size=8).digest(), "little") >> 1
 
 
+def reset_policy(policy, frames, goal, actions, seed: int) -> None:
+    """Call policy.reset with what it accepts: the minimal protocol is reset(context, goal);
+    context_actions and seed are passed to policies whose reset takes them."""
+    import inspect
+
+    params = inspect.signature(policy.reset).parameters
+    takes_any = any(p.kind == p.VAR_KEYWORD for p in params.values())
+    kwargs = {}
+    if "context_actions" in params or takes_any:
+        kwargs["context_actions"] = actions
+    if "seed" in params or takes_any:
+        kwargs["seed"] = seed
+    policy.reset(frames, goal, **kwargs)
+
+
 def run_episode(sim, policy, scene: SceneRecord, episode: Episode, context_frames: np.ndarray,
                 context_actions: np.ndarray | None, cfg: RunConfig, seed: int = 0) -> dict[str, Any]:
     """One episode in a simulator whose scene is loaded; returns its result record."""
@@ -66,7 +81,7 @@ def run_episode(sim, policy, scene: SceneRecord, episode: Episode, context_frame
 
     goal = _read_png(episode.goal_image)
     t0 = time.perf_counter()
-    policy.reset(context_frames, goal, context_actions, seed=episode_seed(episode.episode_id, seed))
+    reset_policy(policy, context_frames, goal, context_actions, episode_seed(episode.episode_id, seed))
     obs = sim.reset(Pose(*episode.start))
     poses = [tuple(obs.pose)]
     path = 0.0
