@@ -90,3 +90,21 @@ def test_parse_methods_for_the_command_line(tmp_path):
                      ([str(tmp_path / "none.json")], "not found")):
         with pytest.raises(ValueError, match=msg):
             parse_methods(bad)
+
+
+def test_policies_from_specs_including_imported_factories():
+    from nolo.evaluation.policies import RandomPolicy, labels_for, make_policy
+
+    p = make_policy({"kind": "import", "factory": "nolo.evaluation.policies:RandomPolicy", "seed": 4})
+    assert isinstance(p, RandomPolicy) and p.seed == 4 and labels_for({"kind": "import", "factory": "x:y"}) is None
+    p.reset(seed=1)
+    a = [p.act() for _ in range(50)]
+    p.reset(seed=1)
+    assert [p.act() for _ in range(50)] == a and set(a) == {0, 1, 2}  # seeded, uniform over movements, no STOP
+    for spec, msg in (({"kind": "import", "factory": "nolo.nothing_here:X"}, "cannot import"),
+                      ({"kind": "import", "factory": "nolo.evaluation.policies:Nope"}, "not found"),
+                      ({"kind": "import", "factory": "RandomPolicy"}, "package.module:callable"),
+                      ({"kind": "teleport"}, "unknown policy kind"), ("random", "must be a dict")):
+        with pytest.raises(ValueError, match=msg):
+            make_policy(spec)
+    assert labels_for({"kind": "topological"}) == "dis" and labels_for({"kind": "topological", "labels": "pixels"}) is None

@@ -43,14 +43,33 @@ class RandomPolicy:
         return int(MOVEMENT_ACTIONS[int(self.rng.integers(len(MOVEMENT_ACTIONS)))])
 
 
-POLICY_KINDS = ("random", "nolo", "topological", "lmm")
+POLICY_KINDS = ("random", "nolo", "topological", "lmm", "import")
+
+
+def _import_factory(path: str):
+    import importlib
+
+    module, _, attr = str(path).partition(":")
+    if not module or not attr:
+        raise ValueError(f"factory must be 'package.module:callable', got {path!r}")
+    try:
+        obj = importlib.import_module(module)
+    except ImportError as exc:
+        raise ValueError(f"cannot import policy factory module {module!r}: {exc}") from None
+    for part in attr.split("."):
+        if not hasattr(obj, part):
+            raise ValueError(f"policy factory {path!r} not found")
+        obj = getattr(obj, part)
+    return obj
 
 
 def make_policy(spec: dict[str, Any]):
     """Build a policy from {"kind": ..., **constructor arguments}.
 
     kinds: random (seed), nolo (run_dir, beta, epsilon, stop_threshold, seed, label_backend,
-    device), topological (see TopologicalPolicy), lmm (see LMMPolicy: endpoint, model, api_key).
+    device), topological (see TopologicalPolicy), lmm (see LMMPolicy: endpoint, model, api_key),
+    import (factory="package.module:callable" plus its keyword arguments: any policy class or
+    function importable in a worker process).
     The key "labels" (which context labels the runner passes) is not a constructor argument.
     """
     if not isinstance(spec, dict) or "kind" not in spec:
@@ -72,6 +91,9 @@ def make_policy(spec: dict[str, Any]):
             from nolo.evaluation.lmm import LMMPolicy
 
             return LMMPolicy(**kwargs)
+        if kind == "import":
+            factory = _import_factory(kwargs.pop("factory", ""))
+            return factory(**kwargs)
     except TypeError as exc:  # an unknown or missing argument: name it in one line
         raise ValueError(f"bad arguments for a {kind!r} policy: {exc}") from None
     raise ValueError(f"unknown policy kind {kind!r}; choose from {', '.join(POLICY_KINDS)}")
@@ -93,6 +115,6 @@ def labels_for(spec: dict[str, Any]) -> str | None:
         from nolo.training.checkpoint import read_config
 
         return read_config(spec["run_dir"]).train.labels
-    if kind == "lmm":
+    if kind in ("lmm", "import"):
         return None
     return "dis"
