@@ -162,29 +162,50 @@ def map_(
 
 @app.command()
 def demo(
-    out: Path = typer.Option(Path("demo"), "--out", "-o", help="Folder for the demo's dataset and pictures."),
-    resolution: int = typer.Option(224, help="Frame size in pixels."),
+    out: Path = typer.Option(Path("demo"), "--out", "-o", help="Folder for the demo's dataset, runs, results and report."),
+    train_steps: int = typer.Option(200, help="Updates per training run (cpu preset)."),
     workers: int = typer.Option(0, help="Parallel worker processes (0: one per CPU core)."),
 ) -> None:
-    """The main job on the embedded simulator: collect a small split and write its pictures."""
-    from nolo.data.collect import CollectConfig
-    from nolo.data.collect import collect as run_collect
-    from nolo.data.dataset import Dataset
-    from nolo.data.pictures import write_scene_pictures
-    from nolo.simulator.protocol import SimulatorConfig
+    """The main job, end to end on a small subset: collect, label, train NOLO and NOLO-C, evaluate, report."""
+    from nolo.demo import DemoConfig, run_demo
 
-    t0 = time.time()
-    typer.echo(f"[demo] collecting {len(DEMO_SCENES)} scenes at {resolution} px into {out / 'dataset'}")
-    run_collect(list(DEMO_SCENES), out / "dataset", SimulatorConfig(resolution=resolution), CollectConfig(), workers=workers or _cpu_count())
-    ds = Dataset(out / "dataset")
-    for sc in ds.scenes():
-        write_scene_pictures(sc, out / "pictures")
-        typer.echo(
-            f"[demo] {sc.scene_id:<20} {sc.split:<13} frames={sc.num_frames} collisions={int(sc.collisions.sum())} "
-            f"objects seen={len(sc.meta['objects_seen'])}/{len(sc.objects)} goal images={len(sc.goals)} "
-            f"episodes={len(sc.episodes('random'))}+{len(sc.episodes('trajectory'))}"
+    result = run_demo(out, DemoConfig(train_steps=train_steps, workers=workers or _cpu_count()), log=typer.echo)
+    typer.echo(f"done in {result['seconds'] / 60:.1f} min; open {result['index']}")
+
+
+@app.command("eval")
+def eval_(
+    dataset: Path = typer.Argument(..., help="Dataset folder with evaluation episodes."),
+    out: Path = typer.Option(..., "--out", "-o", help="Results folder (resumed if it exists)."),
+    method: list[str] = typer.Option(..., "--method", "-m", help="NAME=KIND[:key=value,...], e.g. nolo=nolo:run_dir=runs/s0 (repeat a name for more seeds), or a .json file."),
+    split: list[str] | None = typer.Option(None, help="Splits to evaluate (default: the test splits)."),
+    scene: list[str] | None = typer.Option(None, help="Scene ids instead of splits (repeatable)."),
+    protocol: str = typer.Option("both", help="Start protocol: random, trajectory or both."),
+    success: str = typer.Option("visible", help="visible (the paper: ends when the goal is visible within 1 m) or stop (Habitat: needs STOP)."),
+    max_steps: int = typer.Option(500, help="Step budget per episode, the same for every method."),
+    max_episodes: int | None = typer.Option(None, help="Only the first N episodes per scene and protocol."),
+    workers: int = typer.Option(0, help="Parallel worker processes (0: one per CPU core)."),
+) -> None:
+    """Evaluate methods on a dataset's episodes: SR, SPL, TL, NE tables, charts, maps, index.html."""
+    from nolo.data.dataset import DatasetError
+    from nolo.evaluation import evaluate, parse_methods
+
+    try:
+        result = evaluate(
+            dataset,
+            parse_methods(method),
+            out,
+            splits=split or None,
+            scene_ids=scene or None,
+            protocol=protocol,
+            success=success,
+            max_steps=max_steps,
+            max_episodes=max_episodes,
+            workers=workers or _cpu_count(),
         )
-    typer.echo(f"[demo] pictures in {out / 'pictures'}; done in {time.time() - t0:.0f} s")
+    except (ValueError, DatasetError) as exc:
+        _fail(str(exc))
+    typer.echo(f"{result['episodes']} episodes; report {result['index']}")
 
 
 def main() -> None:

@@ -11,7 +11,7 @@ from nolo.cli import app
 runner = CliRunner()
 
 
-@pytest.mark.parametrize("command", ["collect", "label", "train", "info", "map", "demo"])
+@pytest.mark.parametrize("command", ["collect", "label", "train", "eval", "info", "map", "demo"])
 def test_every_command_has_help(command):
     result = runner.invoke(app, [command, "--help"])
     assert result.exit_code == 0, result.output
@@ -27,6 +27,8 @@ def test_bad_input_is_one_line_with_exit_code_2(tmp_path):
         ["label", str(tmp_path / "missing.mp4")],
         ["train", "--data", str(tmp_path / "missing"), "--run", str(tmp_path / "run")],
         ["train", "--data", str(tmp_path), "--run", str(tmp_path / "run"), "model.no_such_field=1"],
+        ["eval", str(tmp_path / "missing"), "--out", str(tmp_path / "res"), "--method", "random=random"],
+        ["eval", str(tmp_path), "--out", str(tmp_path / "res"), "--method", "nolo=teleport"],
     ]
     for args in cases:
         result = runner.invoke(app, args)
