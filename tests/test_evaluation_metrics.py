@@ -108,3 +108,12 @@ def test_policies_from_specs_including_imported_factories():
         with pytest.raises(ValueError, match=msg):
             make_policy(spec)
     assert labels_for({"kind": "topological"}) == "dis" and labels_for({"kind": "topological", "labels": "pixels"}) is None
+
+
+def test_max_episodes_spreads_over_goal_objects():
+    from nolo.evaluation.runner import spread_subset
+
+    episodes = [f"o{o}-r{k}" for o in range(9) for k in range(10)]  # ordered by goal object
+    picked = spread_subset(episodes, 9)
+    assert len(picked) == 9 and len({e.split("-")[0] for e in picked}) == 9
+    assert spread_subset(episodes, None) == episodes and spread_subset(episodes[:3], 5) == episodes[:3]

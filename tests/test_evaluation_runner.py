@@ -9,7 +9,7 @@ import pytest
 from nolo.actions import Action
 from nolo.data.dataset import Dataset, Episode
 from nolo.evaluation.metrics import path_length
-from nolo.evaluation.runner import RunConfig, read_results, result_key, run_episode, run_evaluation
+from nolo.evaluation.runner import RunConfig, read_results, result_key, run_episode, run_evaluation, spread_subset
 from nolo.simulator.scenes import scene_from_id
 
 METHODS = {"random": {"kind": "random", "seed": 3}, "topological": {"kind": "topological", "labels": "ground_truth"}}
@@ -53,7 +53,7 @@ class Scripted:
 def test_every_method_runs_every_episode_of_both_protocols(sim, tiny_ds, first_run):
     path, records = first_run
     scene = Dataset(tiny_ds).scenes()[0]
-    want = {(m, p, e.episode_id) for m in METHODS for p in ("random", "trajectory") for e in scene.episodes(p)[:2]}
+    want = {(m, p, e.episode_id) for m in METHODS for p in ("random", "trajectory") for e in spread_subset(scene.episodes(p), 2)}
     assert {(r["method"], r["protocol"], r["episode_id"]) for r in records} == want
     assert len(records) == len(want) == len(path.read_text().splitlines())
     sim.load_scene(scene_from_id(scene.scene_id))

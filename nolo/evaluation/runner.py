@@ -298,6 +298,14 @@ def run_chunk(task: dict, sim=None, progress=None) -> list[dict]:
     return out
 
 
+def spread_subset(episodes: list, n: int | None) -> list:
+    """n evenly spaced items of the list (all when n is None or >= its length), in order."""
+    if not n or n >= len(episodes):
+        return list(episodes)
+    idx = np.unique(np.linspace(0, len(episodes) - 1, n).round().astype(int))
+    return [episodes[i] for i in idx]
+
+
 def plan_tasks(dataset_root, methods: dict[str, Any], results_path: Path, scene_ids: list[str],
                protocols: tuple[str, ...], cfg: RunConfig, chunk_size: int | None, max_episodes: int | None) -> tuple[list[dict], int]:
     """The tasks still to run and the number of episodes already in the results file.
@@ -326,7 +334,7 @@ def plan_tasks(dataset_root, methods: dict[str, Any], results_path: Path, scene_
                     raise ValueError(f"method {method!r} needs labels {labels!r}, missing for scene {sid} (run `nolo label`)")
                 todo = []
                 for protocol in protocols:
-                    eps = scene.episodes(protocol)[: max_episodes if max_episodes else None]
+                    eps = spread_subset(scene.episodes(protocol), max_episodes)
                     left = [(protocol, e.episode_id) for e in eps
                             if (method, seed, protocol, cfg.success, cfg.max_steps, e.episode_id) not in done]
                     skipped += len(eps) - len(left)
@@ -378,7 +386,8 @@ def run_evaluation(dataset_root, methods: dict[str, Any], results_path, scene_id
     """Run every method on every episode not yet in `results_path`; return all its records.
 
     methods: {name: spec or [spec per training seed]} (see policies.make_policy).
-    max_episodes: the first n episodes of each protocol per scene (quick runs).
+    max_episodes: n episodes of each protocol per scene, spread evenly over the scene's list
+        (which is ordered by goal object), so a quick run still covers every goal object.
     sim: a simulator to use in this process when workers <= 1 (else each worker makes one).
     """
     from tqdm import tqdm
