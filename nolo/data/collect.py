@@ -215,12 +215,8 @@ def make_episodes(sim, goals: dict[int, list[str]], visible: np.ndarray, context
         # protocol (b): a context pose within +-window steps of the frame where the goal was seen best
         seen_at = int(np.argmax(visible[:, object_id]))
         lo, hi = max(0, seen_at - cfg.trajectory_window), min(len(context_poses) - 1, seen_at + cfg.trajectory_window)
-        steps = [
-            t
-            for t in range(lo, hi + 1)
-            if nav.geodesic_distance(float(context_poses[t, 0]), float(context_poses[t, 1]), object_id) > cfg.min_start_distance
-        ]
-        steps = [t for t in steps if math.isfinite(nav.geodesic_distance(float(context_poses[t, 0]), float(context_poses[t, 1]), object_id))]
+        dist = {t: nav.geodesic_distance(float(context_poses[t, 0]), float(context_poses[t, 1]), object_id) for t in range(lo, hi + 1)}
+        steps = [t for t, d in dist.items() if cfg.min_start_distance < d < math.inf]
         if steps:
             picks = rng.choice(len(steps), size=min(cfg.episodes_per_goal, len(steps)), replace=False)
             for k, p in enumerate(sorted(picks)):
@@ -232,7 +228,7 @@ def make_episodes(sim, goals: dict[int, list[str]], visible: np.ndarray, context
                         "object_id": object_id,
                         "goal_image": images[k % len(images)],
                         "start": [x, z, heading],
-                        "geodesic_distance": nav.geodesic_distance(x, z, object_id),
+                        "geodesic_distance": dist[t],
                         "context_step": int(t),
                         "goal_seen_step": seen_at,
                     }
