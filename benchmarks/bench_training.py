@@ -119,6 +119,13 @@ def bench_latency(lengths: list[int], reps: int) -> list[dict]:
             for _ in range(reps):
                 state = model.step(mem, state, model.embed_frames(obs), goal).state
             row[f"{preset}_step_ms"] = 1e3 * (time.perf_counter() - t0) / reps
+            # the same measurement 500 steps into the episode: the recurrent state keeps it flat
+            for _ in range(500 - reps):
+                state = model.step(mem, state, model.embed_frames(obs), goal).state
+            t0 = time.perf_counter()
+            for _ in range(reps):
+                state = model.step(mem, state, model.embed_frames(obs), goal).state
+            row[f"{preset}_step500_ms"] = 1e3 * (time.perf_counter() - t0) / reps
         rows.append(row)
     return rows
 
@@ -138,12 +145,23 @@ def bench_encoders(reps: int) -> list[dict]:
     return rows
 
 
+def print_latency(lat: list[dict]) -> None:
+    print("### Policy step latency, batch 1, one thread (context encoded once, keys/values cached)\n")
+    print("| context tokens | paper: step (ms) | paper: step 500 (ms) | paper: encode context (ms) "
+          "| cpu: step (ms) | cpu: step 500 (ms) | cpu: encode context (ms) |")
+    print("|---|---|---|---|---|---|---|")
+    for r in lat:
+        print(f"| {r['context']} | {r['paper_step_ms']:.1f} | {r['paper_step500_ms']:.1f} | {r['paper_encode_ms']:.0f} "
+              f"| {r['cpu_step_ms']:.1f} | {r['cpu_step500_ms']:.1f} | {r['cpu_encode_ms']:.0f} |")
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--quick", action="store_true", help="fewer updates, lengths and repetitions")
     ap.add_argument("--paper-batch", type=int, default=2, help="batch for the paper preset (26 takes minutes per update here)")
     ap.add_argument("--one", help=argparse.SUPPRESS)  # internal: run one training preset, print JSON
     ap.add_argument("--threads", type=int, default=1, help=argparse.SUPPRESS)
+    ap.add_argument("--latency-only", action="store_true", help="only the policy step latency table")
     args = ap.parse_args()
     steps = 2 if args.quick else 4
     if args.one:
@@ -152,6 +170,9 @@ def main() -> None:
                                          args.paper_batch if preset == "paper" else None, args.threads)))
         return
 
+    if args.latency_only:
+        print_latency(bench_latency([100, 300, 500, 900], 10 if args.quick else 30))
+        return
     train_rows = []
     for preset, threads in (("cpu", 1), ("cpu", 2), ("paper", 1)):
         cmd = [sys.executable, __file__, "--one", preset, "--threads", str(threads), "--paper-batch", str(args.paper_batch)]
@@ -167,11 +188,8 @@ def main() -> None:
     for r in train_rows:
         print(f"| {r['preset']} | {r['params_m']:.1f} | {r['batch']} | {r['context']} | {r['horizon']} | {r['threads']} | "
               f"{r['s_per_update']:.2f} | {r['samples_per_s']:.1f} | {r['peak_rss_gb']:.2f} |")
-    print("\n### Policy step latency, batch 1, one thread (context encoded once, keys/values cached)\n")
-    print("| context tokens | paper: step (ms) | paper: encode context (ms) | cpu: step (ms) | cpu: encode context (ms) |")
-    print("|---|---|---|---|---|")
-    for r in lat:
-        print(f"| {r['context']} | {r['paper_step_ms']:.1f} | {r['paper_encode_ms']:.0f} | {r['cpu_step_ms']:.1f} | {r['cpu_encode_ms']:.0f} |")
+    print()
+    print_latency(lat)
     print("\n### Frame encoder, one image, one thread (add once per step for the observation)\n")
     print("| encoder | px | ms |")
     print("|---|---|---|")
