@@ -115,7 +115,8 @@ def make_tiny_dataset(
             flip = rng.random(len(noisy)) < 0.1
             noisy[flip] = rng.integers(0, 3, flip.sum())
             write_labels(d / "labels" / f"{noisy_label_name}.json",
-                         Labels(noisy_label_name, noisy, np.full(len(noisy), 0.9, np.float32), {}))
+                         Labels(noisy_label_name, noisy, np.full(len(noisy), 0.9, np.float32), {},
+                                static=np.asarray(collisions, bool)))
         write_json(d / "meta.json", {"format_version": FORMAT_VERSION, "scene_id": scene_id, "family": family,
                                      "split": split, "num_frames": n, "objects": []})
     return root

@@ -30,6 +30,7 @@ from nolo.labeling import (
     label_video,
     label_video_file,
     register_backend,
+    static_pairs,
     video_labels_path,
 )
 from nolo.labeling.rule import DenseScorer
@@ -203,6 +204,8 @@ def test_rendered_miniworld_turns_and_steps(rendered):
         labels = label_video(frames, backend)
         assert np.mean(labels.actions == actions) >= 0.95, backend
         assert (labels.actions[blocked] == F).all()
+        assert np.array_equal(labels.static, blocked), backend  # the no-motion flags find exactly the blocked moves
+        assert np.array_equal(static_pairs(frames), blocked)
     # Rendered left turns: scene content moves right (the convention the rule relies on).
     scorer = DenseScorer(DISBackend())
     t = int(np.flatnonzero(actions == L)[0])
@@ -253,6 +256,7 @@ def test_mp4_round_trip_and_user_video_file(tmp_path, walk85):
     assert data["actions"] == labels.actions.tolist() and data["info"]["source"] == str(video)
     again = read_labels(out)
     assert (again.actions == labels.actions).all() and np.allclose(again.confidence, labels.confidence, atol=1e-4)
+    assert again.static is not None and np.array_equal(again.static, labels.static)
     summary = label_path(video)
     assert summary["kind"] == "video" and summary["pairs"] == len(actions)
 

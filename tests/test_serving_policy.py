@@ -79,7 +79,7 @@ def test_appendix_inference_rule_and_repeats(run, epsilon):
     root, run_dir = run
     scene = Dataset(root).scenes()[0]
     frames, actions = scene.frames(), scene.actions
-    policy = NoloPolicy(run_dir, epsilon=epsilon, stop_threshold=1.0, seed=1)
+    policy = NoloPolicy(run_dir, epsilon=epsilon, stop_threshold=1.0, seed=1, update_every_frame=False)
     outs = counting(policy, "step")
     policy.reset(frames, frames[-1], actions)
     produced, decisions = [], []
@@ -106,6 +106,21 @@ def test_appendix_inference_rule_and_repeats(run, epsilon):
     if epsilon == 0.0 and len(decisions) > 10:
         # uniform over the allowed set: over many decisions it is not always the greedy one
         assert greedy_differs > 0 or all(len(np.flatnonzero((o.logits.softmax(-1)[0] / o.logits.softmax(-1)[0].max() > 0.5).numpy())) == 1 for _, _, o in decisions)
+
+
+def test_state_follows_every_frame_while_repeats_run(run):
+    root, run_dir = run
+    scene = Dataset(root).scenes()[0]
+    frames, actions = scene.frames(), scene.actions
+    policy = NoloPolicy(run_dir, stop_threshold=1.0, seed=1)
+    outs = counting(policy, "step")
+    policy.reset(frames, frames[-1], actions)
+    states = []
+    for t in range(20):
+        policy.act(frames[t])
+        states.append(policy.state.clone())
+    assert len(outs) == 20  # one recurrent step per observation, decisions or repeats alike
+    assert all(not torch.equal(a, b) for a, b in zip(states, states[1:]))
 
 
 def test_stop_when_the_termination_head_fires_and_any_resolution(run):

@@ -14,7 +14,7 @@ from conftest_training import TINY_OVERRIDES, make_tiny_dataset  # noqa: E402
 from nolo.actions import to_semantic  # noqa: E402
 from nolo.data.dataset import Dataset  # noqa: E402
 from nolo.training import Trainer, load_policy, make_config, train  # noqa: E402
-from nolo.training.data import Sampler, TrainingData, dedup_indices, select_context  # noqa: E402
+from nolo.training.data import Sampler, TrainingData, dedup_indices, moving_frames, select_context  # noqa: E402
 
 torch.set_num_threads(1)
 
@@ -39,6 +39,26 @@ def test_select_context_and_dedup():
     assert dedup_indices(f, 0.98).tolist() == [0, 2, 4]
 
 
+def test_moving_frames_drop_the_second_frame_of_each_static_pair():
+    static = np.array([False, True, True, False, True])
+    assert moving_frames(static).tolist() == [0, 1, 4]
+    assert moving_frames(np.zeros(3, bool)).tolist() == [0, 1, 2, 3]
+
+
+def test_drop_blocked_needs_no_motion_flags(tiny_root, tmp_path):
+    import shutil
+
+    from nolo.data.dataset import Labels, write_labels
+
+    root = tmp_path / "data"
+    shutil.copytree(tiny_root, root, ignore=shutil.ignore_patterns(".nolo_cache"))
+    for scene in Dataset(root).scenes():  # label files as an older labeler wrote them
+        write_labels(scene.labels_path("old"), Labels("old", scene.actions, np.ones(len(scene.actions), np.float32), {}))
+    with pytest.raises(ValueError, match="no-motion flags"):
+        TrainingData(make_config("cpu", tiny("train.labels=old")), root, log=lambda m: None)
+    TrainingData(make_config("cpu", tiny("train.labels=old train.drop_blocked=false")), root, log=lambda m: None)
+
+
 def test_samples_are_hindsight_windows(tiny_root):
     cfg = make_config("cpu", tiny("train.context_aug=false"))
     data = TrainingData(cfg, tiny_root, log=lambda m: None)
@@ -55,8 +75,10 @@ def test_samples_are_hindsight_windows(tiny_root):
         found = False
         for scene in ds.scenes():
             sd = next(s for s in data.scenes if s.scene_id == scene.scene_id)
-            sem = to_semantic(scene.actions)
-            for idx in range(T, scene.num_frames):
+            moving = ~scene.collisions  # blocked moves are dropped before sampling
+            sem = to_semantic(scene.actions[moving])
+            assert sd.frames.tolist() == [0, *(np.flatnonzero(moving) + 1).tolist()]
+            for idx in range(T, sd.num_frames):
                 if torch.equal(batch["goal"][b], sd.goal[idx]) and np.array_equal(batch["actions"][b].numpy(), sem[idx - T: idx]):
                     found = torch.equal(batch["obs_inputs"][b], data.visual[scene.scene_id][idx - T: idx])
                     found &= torch.equal(batch["ctx_inputs"][g, 0], data.visual[scene.scene_id][select_context(sd.candidates, 24, None)[0]])

@@ -69,6 +69,9 @@ class Labels:
     actions: np.ndarray  # (N-1,) int64, primitive action codes
     confidence: np.ndarray  # (N-1,) float32 in [0, 1]
     info: dict[str, Any]
+    # (N-1,) bool: the two frames are the same picture (a blocked MoveForward); None in files
+    # written before the labeler recorded it
+    static: np.ndarray | None = None
 
 
 def labels_path(scene_dir: str | os.PathLike, name: str) -> Path:
@@ -84,6 +87,7 @@ def write_labels(path: str | os.PathLike, labels: Labels) -> None:
             "name": labels.name,
             "actions": np.asarray(labels.actions, dtype=np.int64).tolist(),
             "confidence": np.round(np.asarray(labels.confidence, dtype=np.float64), 4).tolist(),
+            **({} if labels.static is None else {"static": np.asarray(labels.static, dtype=np.int64).tolist()}),
             "info": labels.info,
         },
     )
@@ -99,7 +103,16 @@ def read_labels(path: str | os.PathLike) -> Labels:
         raise DatasetError(f"damaged label file {path}: needs 'actions' and 'confidence' lists") from None
     if actions.shape != confidence.shape:
         raise DatasetError(f"damaged label file {path}: {len(actions)} actions but {len(confidence)} confidences")
-    return Labels(name=data.get("name", path.stem), actions=actions, confidence=confidence, info=data.get("info", {}))
+    static = None
+    if "static" in data:
+        try:
+            static = np.asarray(data["static"], dtype=np.int64).astype(bool)
+        except (TypeError, ValueError):
+            raise DatasetError(f"damaged label file {path}: 'static' must be a list of 0/1") from None
+        if static.shape != actions.shape:
+            raise DatasetError(f"damaged label file {path}: {len(actions)} actions but {len(static)} static flags")
+    return Labels(name=data.get("name", path.stem), actions=actions, confidence=confidence, info=data.get("info", {}),
+                  static=static)
 
 
 class SceneRecord:
@@ -244,7 +257,8 @@ class SceneRecord:
         """Pseudo action labels written by `nolo label`; name "ground_truth" gives the true actions."""
         if name == "ground_truth":
             acts = self.actions
-            return Labels("ground_truth", acts, np.ones(len(acts), dtype=np.float32), {})
+            return Labels("ground_truth", acts, np.ones(len(acts), dtype=np.float32), {},
+                          static=np.asarray(self.collisions, dtype=bool))
         path = self.labels_path(name)
         if not path.is_file():
             raise DatasetError(f"scene {self.scene_id} has no labels {name!r} (run `nolo label` first): {path}")

@@ -18,6 +18,7 @@ from nolo.labeling.api import (
     label_video_file,
     labels_valid,
     make_scorer,
+    static_pairs,
     video_labels_path,
 )
 from nolo.labeling.flow import (
@@ -55,6 +56,7 @@ __all__ = [
     "labels_valid",
     "load_state_dict",
     "make_scorer",
+    "static_pairs",
     "register_backend",
     "video_labels_path",
 ]

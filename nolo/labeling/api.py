@@ -15,9 +15,9 @@ from nolo.actions import ACTION_NAMES
 from nolo.data.dataset import Dataset, DatasetError, Labels, SceneRecord, labels_path, read_labels, write_labels
 from nolo.labeling.flow import FlowBackend, available_backends, get_backend
 from nolo.labeling.matching import MATCHERS, MatchScorer
-from nolo.labeling.rule import DenseScorer, PairDetails, label_pairs
+from nolo.labeling.rule import STATIC_MAD, DenseScorer, PairDetails, label_pairs
 
-LABELER_VERSION = 1
+LABELER_VERSION = 2  # 2: label files carry the per-pair no-motion flags
 DEFAULT_BACKEND = "dis"
 DEFAULT_WIDTH = 48  # working width for dense flow: turns and steps stay clear, and it is fast
 MATCH_WIDTH = 160  # keypoint detectors need more pixels than dense flow
@@ -164,8 +164,17 @@ def label_video(
         "mean_confidence": round(float(confidence.mean()), 4),
         "seconds": round(time.perf_counter() - t0, 3),
     }
-    labels = Labels(name=name or default_label_name(backend), actions=actions, confidence=confidence, info=info)
+    labels = Labels(name=name or default_label_name(backend), actions=actions, confidence=confidence, info=info,
+                    static=details.static.copy())
     return (labels, details) if return_details else labels
+
+
+def static_pairs(source) -> np.ndarray:
+    """(N-1,) bool: True where two adjacent frames are the same picture (a blocked move), by the
+    labeler's own no-motion test, on a video file or frames."""
+    outs, _, _ = load_frames(source, [STATIC_WIDTH])
+    small = outs[0]
+    return np.array([cv2.absdiff(small[t], small[t + 1]).mean() < STATIC_MAD for t in range(len(small) - 1)], dtype=bool)
 
 
 def default_label_name(backend) -> str:
@@ -181,7 +190,9 @@ def labels_valid(path: Path, num_frames: int) -> bool:
         labels = read_labels(path)
     except (DatasetError, ValueError, OSError):
         return False
-    return len(labels.actions) == num_frames - 1 and bool(np.isin(labels.actions, (0, 1, 2)).all())
+    # files without the per-pair no-motion flags predate labeler version 2: label again
+    return (len(labels.actions) == num_frames - 1 and bool(np.isin(labels.actions, (0, 1, 2)).all())
+            and labels.static is not None)
 
 
 def label_scene(

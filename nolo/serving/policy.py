@@ -15,6 +15,11 @@ semantic action runs for its repeat count; STOP as soon as the termination head'
 probability exceeds `stop_threshold`. Frames of any resolution are resized to the model's.
 `unstick=True` adds the authors' RoboTHOR rule (not in the paper): when a MoveForward left
 the frame unchanged (blocked) and would be repeated, a random turn is taken instead.
+
+While a semantic action's repeats run, every observation still goes through one recurrent step
+(its decision unused), because training updated the state on every frame of a video; a state
+that skipped the frames in between would see a motion it never saw in training.
+`update_every_frame=False` gives the authors' behaviour (one step per decision).
 """
 
 from __future__ import annotations
@@ -84,7 +89,7 @@ class NoloPolicy:
 
     def __init__(self, run_dir: str | os.PathLike, device: str = "cpu", beta: float = 0.5, epsilon: float = 0.999,
                  stop_threshold: float = 0.5, seed: int = 0, label_backend: str = "dis", num_threads: int | None = 1,
-                 unstick: bool = False):
+                 unstick: bool = False, update_every_frame: bool = True):
         from nolo.training.inference import NavigationPolicy
 
         if not 0.0 <= beta < 1.0:
@@ -99,6 +104,7 @@ class NoloPolicy:
         self.beta, self.epsilon, self.stop_threshold = float(beta), float(epsilon), float(stop_threshold)
         self.label_backend = label_backend
         self.unstick = bool(unstick)
+        self.update_every_frame = bool(update_every_frame)
         self._last_obs, self._last_action = None, None
         self.seed = int(seed)
         self.rng = np.random.default_rng(seed)
@@ -167,7 +173,12 @@ class NoloPolicy:
         blocked = (self.unstick and self._last_action == Action.MOVE_FORWARD and self._last_obs is not None
                    and self._last_obs.shape == obs.shape
                    and float(np.abs(self._last_obs.astype(np.int16) - obs).mean()) < 1.0)
-        action = self._pending.pop() if self._pending else self._decide(obs)
+        if self._pending:
+            action = self._pending.pop()
+            if self.update_every_frame:
+                self._step(obs)
+        else:
+            action = self._decide(obs)
         if blocked and action == Action.MOVE_FORWARD:
             # the authors' rule: a failed move that would repeat becomes a random other action
             self._pending = []
@@ -176,12 +187,17 @@ class NoloPolicy:
         return action
 
     @torch.no_grad()
-    def _decide(self, obs: np.ndarray) -> int:
-        from nolo.model.vn_bert import allowed_actions
-
+    def _step(self, obs: np.ndarray):
+        """One recurrent step on an observation; updates the state, returns the model's output."""
         emb = self.model.embed_frames(self._net._visual_inputs(obs[None]))
         out = self.model.step(self.memory, self.state, emb, self.goal)
         self.state = out.state
+        return out
+
+    def _decide(self, obs: np.ndarray) -> int:
+        from nolo.model.vn_bert import allowed_actions
+
+        out = self._step(obs)
         self.last_stop_probability = float(out.termination.softmax(-1)[0, 1])
         if self.last_stop_probability > self.stop_threshold:
             self.last_semantic = None

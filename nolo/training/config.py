@@ -28,6 +28,10 @@ class TrainConfig:
     labels: str = "dis"
     """Label source read through SceneRecord.labels: a pseudo-label name ("dis", "matching", ...)
     or "ground_truth" for the oracle-action upper bound."""
+    drop_blocked: bool = True
+    """Remove the steps whose two frames are the same picture (blocked MoveForwards, flagged from
+    the pixels by the labeler) from every video before sampling, as the authors' RoboTHOR data
+    does. Kept, they teach "facing a wall: MoveForward" and the policy pushes into walls."""
     family: str | None = None
     """Train on scenes of this family only (None: all families)."""
     split: str = "train"

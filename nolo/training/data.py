@@ -9,6 +9,10 @@ A sample from scene i with goal index idx (horizon <= idx < N):
     reward = done = 1 at the last step only (its action reaches the goal frame)
     context       = the whole video (shortened to model.context_length tokens if selected)
 
+With train.drop_blocked (default) the video is first shortened to its moving frames: a pair the
+labeler flags as static (a blocked MoveForward) drops its second frame and its label, so every
+remaining label is an action that changed the view.
+
 Visual inputs are cached encoder features in "frozen" mode and resized uint8 frames in
 "finetune" mode; indexing is the same for both, so the sampler does not care which.
 """
@@ -34,21 +38,39 @@ from nolo.training.config import Config
 @dataclass
 class SceneData:
     scene_id: str
-    num_frames: int
+    num_frames: int  # frames after blocked steps were removed
+    frames: np.ndarray  # (num_frames,) index of each kept frame in the video
     semantic: np.ndarray  # (N-1,) int64 semantic class of each step's label
     confidence: np.ndarray  # (N-1,) float32
     goal: Tensor  # (N, goal_dim) frozen goal-encoder features of every frame
     candidates: np.ndarray  # frame indices the context may use (after near-duplicate removal)
 
 
-def scene_semantic_labels(scene: SceneRecord, source: str) -> tuple[np.ndarray, np.ndarray]:
-    """Labels ``source`` of a scene as semantic classes (N-1,) and their confidences."""
+def moving_frames(static: np.ndarray) -> np.ndarray:
+    """Indices of the frames kept when every static pair (t, t+1) drops frame t+1: the video as
+    if blocked moves had never been tried. Frame 0 is always kept."""
+    static = np.asarray(static, dtype=bool)
+    return np.concatenate([[0], np.flatnonzero(~static) + 1]).astype(np.int64)
+
+
+def scene_semantic_labels(scene: SceneRecord, source: str, drop_blocked: bool = True
+                          ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Labels ``source`` of a scene as semantic classes (M-1,), their confidences (M-1,) and the
+    kept frame indices (M,): all frames, or only the moving ones with ``drop_blocked``."""
     labels = scene.labels(source)
+    actions, confidence = labels.actions, labels.confidence.astype(np.float32)
+    frames = np.arange(len(actions) + 1)
+    if drop_blocked:
+        if labels.static is None:
+            raise ValueError(f"scene {scene.scene_id}: labels {source!r} have no no-motion flags (written by an "
+                             f"older labeler); run `nolo label` again, or set train.drop_blocked=false")
+        frames = moving_frames(labels.static)
+        actions, confidence = actions[~labels.static], confidence[~labels.static]
     try:
-        semantic = to_semantic(labels.actions)
+        semantic = to_semantic(actions)
     except ValueError as exc:
         raise ValueError(f"scene {scene.scene_id}, labels {source!r}: {exc}") from None
-    return semantic, labels.confidence.astype(np.float32)
+    return semantic, confidence, frames
 
 
 def dedup_indices(features: Tensor, threshold: float) -> np.ndarray:
@@ -96,26 +118,29 @@ class TrainingData:
         self.records: dict[str, SceneRecord] = {}
         self.visual: dict[str, Tensor] = {}
         self.scenes: list[SceneData] = []
+        self.frames_kept: dict[str, np.ndarray] = {}
         for scene in scenes:
-            if scene.num_frames <= t.horizon:
-                log(f"skipping scene {scene.scene_id}: {scene.num_frames} frames, horizon {t.horizon} needs more")
+            semantic, confidence, kept = scene_semantic_labels(scene, t.labels, t.drop_blocked)
+            if len(kept) <= t.horizon:
+                log(f"skipping scene {scene.scene_id}: {len(kept)} frames, horizon {t.horizon} needs more")
                 continue
-            semantic, confidence = scene_semantic_labels(scene, t.labels)
-            goal = self._features(scene, m.goal_encoder, m.goal_weights)
+            self.frames_kept[scene.scene_id] = kept
+            index = torch.from_numpy(kept)
+            goal = self._features(scene, m.goal_encoder, m.goal_weights)[index]
             if m.visual_mode == "frozen":
                 same = (m.visual_encoder, m.visual_weights) == (m.goal_encoder, m.goal_weights)
-                self.visual[scene.scene_id] = goal if same else self._features(scene, m.visual_encoder, m.visual_weights)
+                self.visual[scene.scene_id] = goal if same else self._features(scene, m.visual_encoder, m.visual_weights)[index]
             if m.context_select == "dedup":
                 candidates = dedup_indices(goal, m.dedup_threshold)
             else:
-                candidates = np.arange(scene.num_frames)
-                if m.context_select == "all" and scene.num_frames > m.context_length:
+                candidates = np.arange(len(kept))
+                if m.context_select == "all" and len(kept) > m.context_length:
                     raise ValueError(
-                        f"scene {scene.scene_id} has {scene.num_frames} frames but model.context_length is "
+                        f"scene {scene.scene_id} has {len(kept)} frames but model.context_length is "
                         f"{m.context_length}; raise it or set model.context_select=uniform"
                     )
             self.records[scene.scene_id] = scene
-            self.scenes.append(SceneData(scene.scene_id, scene.num_frames, semantic, confidence, goal, candidates))
+            self.scenes.append(SceneData(scene.scene_id, len(kept), kept, semantic, confidence, goal, candidates))
         if not self.scenes:
             raise ValueError(f"no scene in {dataset_root} is longer than train.horizon={t.horizon} frames")
         self._goal_encoder = None  # free it: features are cached
@@ -145,7 +170,7 @@ class TrainingData:
     def visual_inputs(self, scene_id: str) -> Tensor:
         if self.cfg.model.visual_mode == "frozen":
             return self.visual[scene_id]
-        return self._scene_frames(self.records[scene_id])
+        return self._scene_frames(self.records[scene_id])[torch.from_numpy(self.frames_kept[scene_id])]
 
 
 class Sampler:

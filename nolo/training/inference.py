@@ -20,7 +20,7 @@ import torch
 from nolo.actions import Action, from_semantic, to_semantic
 from nolo.model.encoders import build_goal_encoder, encode_frames, resize_frames
 from nolo.model.vn_bert import NO_ACTION, select_action
-from nolo.training.data import dedup_indices, select_context
+from nolo.training.data import dedup_indices, moving_frames, select_context
 from nolo.training.trainer import load_policy
 
 
@@ -60,6 +60,14 @@ class NavigationPolicy:
         frames, actions = np.asarray(frames), np.asarray(actions)
         if frames.ndim != 4 or len(actions) != len(frames) - 1:
             raise ValueError(f"need frames (N, H, W, 3) and N-1 actions, got {frames.shape} and {actions.shape}")
+        if getattr(self.cfg.train, "drop_blocked", False):
+            # the context as the policy was trained on it: blocked moves removed (see training/data.py)
+            from nolo.labeling import static_pairs
+
+            static = static_pairs(frames)
+            if static.all():
+                static[:] = False  # a video that never moves: keep it whole rather than empty
+            frames, actions = frames[moving_frames(static)], actions[~static]
         m = self.cfg.model
         if not m.use_context:
             idx = np.arange(min(len(frames), 1))
