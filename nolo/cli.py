@@ -208,6 +208,42 @@ def eval_(
     typer.echo(f"{result['episodes']} episodes; report {result['index']}")
 
 
+@app.command()
+def benchmark(
+    dataset: Path = typer.Argument(..., help="Collected dataset (all families' train and test splits)."),
+    out: Path = typer.Option(Path("benchmark"), "--out", "-o", help="Folder for the runs, results and benchmark.md (resumed if it exists)."),
+    family: list[str] | None = typer.Option(None, help="Training families (default: apartments and buildings)."),
+    method: list[str] | None = typer.Option(None, "--method", "-m", help="Learned methods to train (default: NOLO, NOLO-C, NOLO-T, NOLO(M), BC, oracle)."),
+    baseline: list[str] | None = typer.Option(None, help="Baselines (default: Random, Topological)."),
+    seeds: int = typer.Option(3, help="Training seeds per method (0..N-1)."),
+    train_overrides: str = typer.Option("", help='Extra training settings for every run, e.g. "train.steps=3000".'),
+    protocol: str = typer.Option("both", help="Start protocol: random, trajectory or both."),
+    max_episodes: int | None = typer.Option(None, help="Only N episodes per scene and protocol."),
+    cross_domain: bool = typer.Option(True, help="Also test NOLO across families."),
+    workers: int = typer.Option(0, help="Evaluation worker processes (0: one per CPU core)."),
+) -> None:
+    """The full protocol: train every method with several seeds, evaluate them all, gather the tables."""
+    from nolo.benchmark import BASELINES, LEARNED, BenchmarkConfig, run_benchmark
+    from nolo.data.dataset import DatasetError
+
+    cfg = BenchmarkConfig(
+        families=tuple(family or ("apartments", "buildings")),
+        methods=tuple(method or LEARNED),
+        baselines=tuple(BASELINES if baseline is None else baseline),
+        seeds=tuple(range(seeds)),
+        train_overrides=train_overrides,
+        protocol=protocol,
+        max_episodes=max_episodes,
+        cross_domain=cross_domain,
+        workers=workers or _cpu_count(),
+    )
+    try:
+        result = run_benchmark(dataset, out, cfg, log=typer.echo)
+    except (ValueError, DatasetError) as exc:
+        _fail(str(exc))
+    typer.echo(f"tables: {result['markdown']}")
+
+
 def main() -> None:
     try:
         app()

@@ -36,6 +36,11 @@ def _to_jsonable(obj: Any) -> Any:
     raise TypeError(f"not JSON serialisable: {type(obj).__name__}")
 
 
+def write_text(path: str | os.PathLike, text: str) -> None:
+    """Write a text file atomically (UTF-8)."""
+    _atomic_write_bytes(Path(path), text.encode("utf-8"))
+
+
 def write_json(path: str | os.PathLike, obj: Any) -> None:
     """Write `obj` as indented JSON, atomically (temporary file + rename)."""
     text = json.dumps(obj, indent=1, default=_to_jsonable)

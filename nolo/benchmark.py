@@ -1,0 +1,201 @@
+"""The full protocol: train every method with several seeds, evaluate all of them, one report.
+
+    nolo benchmark DATA --out bench/                   # everything (hours on 2 cores)
+    nolo benchmark DATA --out bench/ --family apartments --seeds 0 --method NOLO --method BC
+
+For every training family (apartments, buildings) and every learned method (NOLO and the
+paper's ablations, below) it trains one `cpu`-preset run per seed on that family's train split,
+then evaluates the runs of a family on the family's test splits beside the baselines (random,
+topological graph), and the cross-domain pairs (trained on one family, tested on the other:
+the paper's R2H / H2R). Every stage resumes: finished runs are not trained again, finished
+episodes are not run again. The report of each evaluation is the usual results folder
+(`nolo eval`); `<out>/benchmark.md` gathers their tables.
+
+    <out>/runs/<family>/<method>/s<seed>/      training runs
+    <out>/results/<family>/                    in-domain evaluation (index.html, tables)
+    <out>/results/cross-domain/                trained on one family, tested on the other
+    <out>/benchmark.md                         every table, and how it was made
+"""
+
+from __future__ import annotations
+
+import re
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+# The learned methods: training overrides on top of the preset. NOLO(M) learns from keypoint-
+# matching pseudo labels, the oracle from the simulator's true actions (an upper bound).
+LEARNED = {
+    "NOLO": "",
+    "NOLO-C": "model.use_context=false",
+    "NOLO-T": "train.temporal=false",
+    "NOLO(M)": "train.labels=matching",
+    "BC": "train.bc_only=true",
+    "NOLO (oracle labels)": "train.labels=ground_truth",
+}
+BASELINES = {
+    "Random": {"kind": "random"},
+    "Topological": {"kind": "topological"},
+}
+TEST_SPLITS = {"apartments": ("unseen_layout", "unseen_room"), "buildings": ("test",)}
+# cross-domain: (trained on, tested on split)
+CROSS_DOMAIN = {"apartments": "buildings/test", "buildings": "apartments/unseen_room"}
+
+
+@dataclass
+class BenchmarkConfig:
+    """What the benchmark trains and evaluates; the defaults are the whole protocol."""
+
+    families: tuple[str, ...] = ("apartments", "buildings")
+    """Training families; each is evaluated on its own test splits and across domains."""
+    methods: tuple[str, ...] = tuple(LEARNED)
+    """Learned methods to train (names of LEARNED)."""
+    baselines: tuple[str, ...] = tuple(BASELINES)
+    """Baselines evaluated beside them (names of BASELINES)."""
+    seeds: tuple[int, ...] = (0, 1, 2)
+    """Training seeds per method; tables give the mean and std over them."""
+    preset: str = "cpu"
+    """Training preset of every run."""
+    train_overrides: str = ""
+    """Extra key=value training settings for every run, e.g. "train.steps=3000"."""
+    protocol: str = "both"
+    """Start protocol(s): random, trajectory or both."""
+    success: str = "visible"
+    """visible (the paper) or stop (Habitat)."""
+    max_steps: int = 500
+    """Step budget per episode, the same for every method."""
+    max_episodes: int | None = None
+    """At most this many episodes per scene and protocol (None: all)."""
+    cross_domain: bool = True
+    """Also evaluate NOLO trained on one family on the other family's test split."""
+    workers: int = 2
+    """Evaluation worker processes."""
+    labels: str = "dis"
+    """Pseudo labels of the learned methods (NOLO(M) and the oracle use their own)."""
+    extra: dict = field(default_factory=dict)
+    """Reserved for callers: stored in benchmark.md's header."""
+
+    def validate(self) -> None:
+        unknown = [m for m in self.methods if m not in LEARNED]
+        if unknown:
+            raise ValueError(f"unknown method(s) {', '.join(unknown)}; choose from {', '.join(LEARNED)}")
+        unknown = [b for b in self.baselines if b not in BASELINES]
+        if unknown:
+            raise ValueError(f"unknown baseline(s) {', '.join(unknown)}; choose from {', '.join(BASELINES)}")
+        unknown = [f for f in self.families if f not in TEST_SPLITS]
+        if unknown:
+            raise ValueError(f"unknown family {', '.join(unknown)}; choose from {', '.join(TEST_SPLITS)}")
+        if not self.seeds:
+            raise ValueError("at least one training seed is needed")
+
+
+def slug(name: str) -> str:
+    """A folder name for a method name: "NOLO (oracle labels)" -> "nolo-oracle-labels"."""
+    return re.sub(r"[^a-z0-9]+", "-", name.lower()).strip("-")
+
+
+def run_dir(out: Path, family: str, method: str, seed: int) -> Path:
+    return out / "runs" / family / slug(method) / f"s{seed}"
+
+
+def run_benchmark(dataset_root: str | Path, out: str | Path, cfg: BenchmarkConfig | None = None, log=print,
+                  sim=None) -> dict:
+    """Train and evaluate everything `cfg` names; returns {"markdown": path, "results": {...}}.
+    `sim`: a simulator to evaluate in (single-worker runs in a process that already holds one)."""
+    from nolo.evaluation import evaluate
+    from nolo.labeling import label_dataset
+    from nolo.training import train
+
+    cfg = cfg or BenchmarkConfig()
+    cfg.validate()
+    out = Path(out)
+    t0 = time.time()
+
+    def stage(text: str) -> None:
+        log(f"[benchmark {time.time() - t0:7.0f} s] {text}")
+
+    from nolo.data.dataset import Dataset
+
+    ds = Dataset(dataset_root)
+    # 1. labels every method needs, train and test scenes alike: a run's own label source also
+    # labels the context videos it is tested with (resumable: valid files are skipped)
+    label_sources = {cfg.labels}
+    label_sources |= {"matching"} if "NOLO(M)" in cfg.methods else set()
+    label_families = set(cfg.families) | ({"apartments", "buildings"} if cfg.cross_domain else set())
+    for family in sorted(label_families):
+        if not ds.scene_ids(family=family):
+            continue
+        for source in sorted(label_sources):
+            stage(f"labels {source!r} for {family}")
+            label_dataset(dataset_root, source, family=family)
+
+    def present(splits: list[str]) -> list[str]:
+        """The family/split names that have scenes here; a subset of the dataset skips the rest."""
+        keep = [s for s in splits if ds.scene_ids(family=s.split("/")[0], split=s.split("/")[1])]
+        for s in splits:
+            if s not in keep:
+                stage(f"no scene of {s} in {dataset_root}: skipped")
+        return keep
+
+    # 2. training runs
+    for family in cfg.families:
+        for method in cfg.methods:
+            extra = LEARNED[method]
+            labels = "" if "train.labels=" in extra else f"train.labels={cfg.labels}"
+            for seed in cfg.seeds:
+                rd = run_dir(out, family, method, seed)
+                stage(f"train {method} on {family}, seed {seed} -> {rd}")
+                overrides = f"train.family={family} train.seed={seed} {labels} {extra} {cfg.train_overrides}"
+                train(cfg.preset, dataset_root, rd, overrides=overrides.split())
+
+    def specs(family: str, method: str) -> list[dict]:
+        return [{"kind": "nolo", "run_dir": str(run_dir(out, family, method, s))} for s in cfg.seeds]
+
+    # 3. in-domain evaluation, then cross-domain
+    results = {}
+    for family in cfg.families:
+        methods = {m: specs(family, m) for m in cfg.methods}
+        methods.update({b: BASELINES[b] for b in cfg.baselines})
+        splits = present([f"{family}/{s}" for s in TEST_SPLITS[family]])
+        if not splits:
+            continue
+        stage(f"evaluate {len(methods)} methods on {', '.join(splits)}")
+        results[family] = evaluate(dataset_root, methods, out / "results" / family, splits=splits,
+                                   protocol=cfg.protocol, success=cfg.success, max_steps=cfg.max_steps,
+                                   max_episodes=cfg.max_episodes, workers=cfg.workers, sim=sim)
+    if cfg.cross_domain and "NOLO" in cfg.methods:
+        for family in cfg.families:
+            split = CROSS_DOMAIN[family]
+            if not present([split]):
+                continue
+            name = f"NOLO trained on {family}"
+            methods = {name: specs(family, "NOLO")}
+            methods.update({b: BASELINES[b] for b in cfg.baselines})
+            stage(f"cross-domain: {name} on {split}")
+            results[f"cross-{family}"] = evaluate(dataset_root, methods, out / "results" / "cross-domain",
+                                                  splits=[split], protocol=cfg.protocol, success=cfg.success,
+                                                  max_steps=cfg.max_steps, max_episodes=cfg.max_episodes,
+                                                  workers=cfg.workers, sim=sim)
+    md = write_markdown(out, cfg, results, time.time() - t0)
+    stage(f"done: {md}")
+    return {"markdown": str(md), "results": results}
+
+
+def write_markdown(out: Path, cfg: BenchmarkConfig, results: dict, seconds: float) -> Path:
+    """Gather every results folder's tables into <out>/benchmark.md."""
+    from nolo.fileio import write_text
+
+    lines = ["# nolo benchmark", "",
+             f"Seeds {list(cfg.seeds)}, preset `{cfg.preset}` {cfg.train_overrides}, protocol {cfg.protocol}, "
+             f"success {cfg.success}, budget {cfg.max_steps} steps, "
+             f"{'all episodes' if cfg.max_episodes is None else f'{cfg.max_episodes} episodes per scene and protocol'}; "
+             f"{seconds / 60:.1f} min wall (including the stages resumed from earlier runs).", ""]
+    for key, res in results.items():
+        folder = Path(res["index"]).parent
+        lines += [f"## {key}", "", f"{res['episodes']} episodes; report `{folder / 'index.html'}`", ""]
+        for table in sorted(folder.glob("*/comparison.md")) + sorted(folder.glob("*/ablation.md")):
+            lines += [f"### {table.parent.name}: {table.stem}", "", table.read_text().strip(), ""]
+    path = out / "benchmark.md"
+    write_text(path, "\n".join(lines) + "\n")
+    return path

@@ -1,0 +1,57 @@
+"""`nolo benchmark` end to end on two tiny collected scenes: labels, seeds, resume, tables."""
+
+import sys
+from pathlib import Path
+
+import pytest
+
+sys.path.insert(0, str(Path(__file__).parent))
+from conftest_training import TINY_OVERRIDES  # noqa: E402
+
+from nolo.benchmark import BenchmarkConfig, run_benchmark, run_dir, slug  # noqa: E402
+
+
+@pytest.fixture(scope="module")
+def two_scenes(sim, tmp_path_factory):
+    from nolo.data.collect import CollectConfig, collect_scene
+    from nolo.simulator.scenes import generate_scene
+
+    root = tmp_path_factory.mktemp("benchds")
+    cfg = CollectConfig(num_frames=120, rollouts=1, goal_views=2, episodes_per_goal=2)
+    collect_scene(sim, generate_scene("apartments", 1, 1), root, cfg)  # train split
+    collect_scene(sim, generate_scene("apartments", 1, 5), root, cfg)  # unseen layout
+    return root
+
+
+def test_slug():
+    assert slug("NOLO (oracle labels)") == "nolo-oracle-labels" and slug("NOLO(M)") == "nolo-m"
+
+
+def test_unknown_names_are_refused():
+    with pytest.raises(ValueError, match="unknown method"):
+        BenchmarkConfig(methods=("NOLO-X",)).validate()
+    with pytest.raises(ValueError, match="unknown family"):
+        BenchmarkConfig(families=("castles",)).validate()
+
+
+def test_benchmark_trains_every_seed_evaluates_and_resumes(sim, two_scenes, tmp_path):
+    cfg = BenchmarkConfig(
+        families=("apartments",), methods=("NOLO", "NOLO(M)"), baselines=("Random",), seeds=(0, 1),
+        train_overrides=TINY_OVERRIDES + " train.steps=2 train.checkpoint_every=2",
+        protocol="random", max_steps=8, max_episodes=1, cross_domain=False, workers=1,
+    )
+    out = tmp_path / "bench"
+    logs = []
+    result = run_benchmark(two_scenes, out, cfg, log=logs.append, sim=sim)
+    for method in cfg.methods:
+        for seed in cfg.seeds:
+            assert (run_dir(out, "apartments", method, seed) / "checkpoint" / "model.safetensors").is_file()
+    assert (two_scenes / "apartments-t01-l1" / "labels" / "matching.json").is_file()  # NOLO(M)'s labels were made
+    text = Path(result["markdown"]).read_text()
+    assert "NOLO(M)" in text and "Random" in text and "comparison" in text
+    # 2 learned methods x 2 seeds + random, 1 episode each
+    assert result["results"]["apartments"]["episodes"] == 5
+    # a second call trains and runs nothing again
+    before = (out / "results" / "apartments" / "results.jsonl").read_text()
+    run_benchmark(two_scenes, out, cfg, log=logs.append, sim=sim)
+    assert (out / "results" / "apartments" / "results.jsonl").read_text() == before
