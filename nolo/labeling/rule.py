@@ -44,6 +44,8 @@ CALIB_PAIRS = 60
 YAW_FOVS = (35.0, 50.0, 65.0, 80.0, 95.0, 110.0)
 YAW_PITCHES = (0.0, -10.0, -20.0, -30.0)  # camera pitch (degrees, negative = looking down) tried with them
 YAW_VOTERS = 16  # voters used to pick the turn model (each candidate costs two flows per voter)  # pairs used to calibrate c
+# Centre shifts tried for each yaw model, relative to the pure-shift estimate (which overestimates it).
+YAW_SHIFT_SCALES = np.arange(0.70, 1.051, 0.05)
 MIN_VOTES = 2.0  # below this total vote weight the video is taken to contain no turns
 MIN_OVERLAP = 0.15
 CENTRE_TOLERANCE = 0.05  # fraction of width: residual sideways flow at the centre a right hypothesis may leave
@@ -85,7 +87,7 @@ class DenseScorer:
             mx, my = np.nan_to_num(mx, nan=-1.0), np.nan_to_num(my, nan=-1.0)
             if len(self._map_cache) > 512:  # calibration grids come and go
                 self._map_cache.clear()
-            hit = self._map_cache[key] = (mx, my, valid, float(valid.mean()))
+            hit = self._map_cache[key] = (mx, my, valid, float(valid.mean()), valid.astype(np.uint8))
         return hit
 
     def prepare(self, a: np.ndarray, b: np.ndarray):
@@ -102,14 +104,14 @@ class DenseScorer:
         c0, c1 = int(round(w * 0.375)), int(round(w * 0.625))
         out = np.full(len(hyps), np.nan, dtype=np.float64)
         for i, (kind, p) in enumerate(hyps):
-            mx, my, valid, overlap = self._maps(kind, p, h, w)
+            mx, my, valid, overlap, valid8 = self._maps(kind, p, h, w)
             if overlap < MIN_OVERLAP:
                 continue
             # Replicated borders keep the flow from locking onto an artificial black edge.
             bw = cv2.remap(b, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
-            if not refine:
-                res = np.abs(bw.astype(np.float32) - af)[valid]
-                out[i] = float(res.mean() / (tex[valid].mean() + TEXTURE_FLOOR))
+            if not refine:  # the same quantities as below without the flow (masked means: fast)
+                res = cv2.mean(cv2.absdiff(bw, a), mask=valid8)[0]
+                out[i] = float(res / (cv2.mean(tex, mask=valid8)[0] + TEXTURE_FLOOR))
                 continue
             f = self.backend.flow(a, bw)
             fx, fy = gx + f[..., 0], gy + f[..., 1]
@@ -195,6 +197,7 @@ def calibrate_turn_shift(scorer, states: list, e_forward: np.ndarray, width: int
     grid = np.arange(lo, hi + 1e-9, step)
     votes: dict[int, float] = {}
     voters: list[tuple[int, float, int]] = []  # (pair, gain, grid index voted for)
+    signs: dict[int, float] = {}  # +1: the voter's best shift moved content right (a left turn)
     for i in cand:
         hyps = [("shift", s) for s in grid] + [("shift", -s) for s in grid]
         # Coarse pass without flow: a pure shift already lines up a turn pair near the right c.
@@ -210,6 +213,7 @@ def calibrate_turn_shift(scorer, states: list, e_forward: np.ndarray, width: int
             continue
         votes[k % len(grid)] = votes.get(k % len(grid), 0.0) + gain
         voters.append((i, gain, k % len(grid)))
+        signs[i] = 1.0 if k < len(grid) else -1.0
     total = float(sum(votes.values()))
     if total < MIN_VOTES:
         return {"turn_shift": None, "votes": total, "voters": len(voters)}
@@ -237,22 +241,53 @@ def calibrate_turn_shift(scorer, states: list, e_forward: np.ndarray, width: int
         # The turn's image motion is not a pure shift: it grows towards the edges by an amount
         # set by the focal length. Pick the focal length (as a field of view) that explains the
         # same voters best; "shift" (infinite focal length) stays if nothing beats it.
-        best = (best_shift, None, 0.0)
+        sub = agree[:YAW_VOTERS]
+        coarse = (np.inf, None, 0.0, c)
         for fov in YAW_FOVS:
             fr = 0.5 / math.tan(math.radians(fov) / 2)
             for pitch in YAW_PITCHES:
-                acc = 0.0
-                for i in agree[:YAW_VOTERS]:
-                    hyp = (c, fr, math.radians(pitch))
-                    e = scorer.errors(states[i], [("yaw", hyp), ("yaw", (-c, fr, math.radians(pitch)))])
-                    e = np.where(np.isfinite(e), e, np.inf)
-                    acc += float(e.min())
-                if acc < best[0] * len(agree[:YAW_VOTERS]) / len(agree):
-                    best = (acc * len(agree) / len(agree[:YAW_VOTERS]), fov, pitch)
+                cm, acc = _fit_centre_shift(scorer, states, sub, signs, c, fr, math.radians(pitch))
+                if acc < coarse[0]:
+                    coarse = (acc, fov, pitch, cm)
+        best = (best_shift * len(sub) / len(agree), None, 0.0, c)
+        if coarse[1] is not None:
+            fr = 0.5 / math.tan(math.radians(coarse[1]) / 2)
+            acc = 0.0
+            for i in sub:
+                e = scorer.errors(states[i], [("yaw", (coarse[3] * signs[i], fr, math.radians(coarse[2])))])
+                acc += float(e[0]) if np.isfinite(e[0]) else np.inf
+            if acc < best[0]:
+                best = (acc, *coarse[1:])
         if best[1] is not None:
-            out.update(turn_model="yaw", horizontal_fov=float(best[1]), pitch=float(best[2]),
-                       focal=round(0.5 / math.tan(math.radians(best[1]) / 2), 5))
+            out.update(turn_shift=round(best[3], 5), turn_model="yaw", horizontal_fov=float(best[1]),
+                       pitch=float(best[2]), focal=round(0.5 / math.tan(math.radians(best[1]) / 2), 5))
     return out
+
+
+def _fit_centre_shift(scorer, states: list, pairs: list[int], signs: dict[int, float], c: float, fr: float,
+                      pitch: float) -> tuple[float, float]:
+    """The centre shift under the yaw model (fr, pitch) that lines up the voters' frames best.
+
+    A pure shift fitted to a turn pair overestimates the image centre's motion (content near the
+    edges moves further), by an amount that depends on the lens, so each lens is given its own
+    centre shift. A turn in place is a rotation: no parallax, so the warp alone (no flow) should
+    line the frames up, and its residual measures sub-pixel misfits that the flow would absorb.
+    """
+    def total(scales: np.ndarray) -> np.ndarray:
+        acc = np.zeros(len(scales))
+        for i in pairs:
+            e = scorer.errors(states[i], [("yaw", (c * s * signs[i], fr, pitch)) for s in scales], refine=False)
+            acc += np.where(np.isfinite(e), e, np.inf)
+        return acc
+
+    # Coarse to fine: the scale grid, then half a grid step either side of its best point.
+    scales, acc = YAW_SHIFT_SCALES, total(YAW_SHIFT_SCALES)
+    k = int(acc.argmin())
+    half = (scales[1] - scales[0]) / 2
+    fine = np.array([scales[k] - half, scales[k] + half])
+    scales, acc = np.r_[scales[k], fine], np.r_[acc[k], total(fine)]
+    k = int(acc.argmin())
+    return float(c * scales[k]), float(acc[k])
 
 
 def turn_hypotheses(calib: dict[str, Any]) -> list[tuple[str, Any]]:

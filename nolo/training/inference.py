@@ -69,6 +69,7 @@ class NavigationPolicy:
                 static[:] = False  # a video that never moves: keep it whole rather than empty
             frames, actions = frames[moving_frames(static)], actions[~static]
         m = self.cfg.model
+        goal_feats = None
         if not m.use_context:
             idx = np.arange(min(len(frames), 1))
         elif m.context_select == "dedup":
@@ -79,7 +80,10 @@ class NavigationPolicy:
         else:
             idx = np.arange(len(frames))
         semantic = np.append(to_semantic(actions), NO_ACTION)[idx]
-        vis = self._visual_inputs(frames[idx])
+        if goal_feats is not None and self.feature_encoder is self.goal_encoder:
+            vis = goal_feats[torch.from_numpy(idx).to(goal_feats.device)]  # already encoded for the selection
+        else:
+            vis = self._visual_inputs(frames[idx])
         ctx = self.model.embed_frames(vis.unsqueeze(0))
         self.memory = self.model.encode_context(ctx, torch.from_numpy(semantic).unsqueeze(0).to(self.device))
         self.state = self.memory.h0
