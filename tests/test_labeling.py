@@ -185,6 +185,41 @@ def test_synthetic_walk_any_field_of_view(fov, backend):
     assert abs(labels.info["calibration"]["turn_shift"] - expected) < 0.25 * expected
 
 
+def _striped_walk(seed: int, period: int, fov: float = 90.0, pitch: float = -20.0, steps: int = 60):
+    """synthetic_walk's rule, with a camera pitched down and walls of vertical planks (a texture
+    that repeats across the image: a pure-shift fit of a turn lands on a neighbouring alias)."""
+    rng = np.random.default_rng(seed)
+    cam = SyntheticCamera(96, fov, seed, pitch_deg=pitch)
+    stripes = 120 + 60 * np.sin(2 * np.pi * np.arange(cam.wall_tex.shape[1]) / period)
+    cam.wall_tex = np.clip(0.8 * stripes[None, :] + 0.2 * cam.wall_tex, 0, 255).astype(np.uint8)
+    cam.pos = np.array([rng.uniform(-1, 1), rng.uniform(-1, 1)])
+    cam.heading = rng.uniform(0, 2 * math.pi)
+    frames, actions, pending = [cam.frame()], [], []
+    while len(actions) < steps:
+        a = pending.pop() if pending else F
+        if cam.step(a):
+            pending = [int(rng.choice([L, R]))] * int(rng.choice([1, 2, 3]))
+        frames.append(cam.frame())
+        actions.append(a)
+    return np.stack(frames), np.array(actions)
+
+
+@pytest.mark.parametrize("seed", [1, 2])
+def test_turn_model_calibrated_jointly_with_its_centre_shift(seed):
+    # A 30 degree turn seen by a 90 degree lens pitched 20 degrees down moves the image centre by
+    # 0.266 W and the edges further. The centre shift must be fitted under the chosen lens model:
+    # the pure-shift estimate (about 0.29 W here) paired with a narrower lens mislabels turns in
+    # front of plank walls (measured on the apartments scenes before the joint fit).
+    frames, actions = _striped_walk(seed, period=24)
+    labels = label_video(frames, "dis")
+    cal = labels.info["calibration"]
+    fr, pitch, th = 0.5, math.radians(-20.0), math.radians(30.0)
+    expected = fr * math.cos(pitch) * math.sin(th) / (math.sin(pitch) ** 2 + math.cos(pitch) ** 2 * math.cos(th))
+    assert cal["turn_model"] == "yaw" and abs(cal["horizontal_fov"] - 90.0) <= 7.5 and cal["pitch"] == -20.0
+    assert abs(cal["turn_shift"] - expected) < 0.04 * expected
+    assert np.mean(labels.actions == actions) >= 0.95
+
+
 def test_matching_backend_on_synthetic_walk():
     frames, actions, _ = synthetic_walk(60, size=160, fov_deg=85.0, seed=1)
     labels = label_video(frames, "orb")

@@ -43,7 +43,7 @@ CALIB_PAIRS = 60
 # Horizontal fields of view tried for the exact turn model (degrees); a phone's main camera is ~65-75.
 YAW_FOVS = (35.0, 50.0, 65.0, 80.0, 95.0, 110.0)
 YAW_PITCHES = (0.0, -10.0, -20.0, -30.0)  # camera pitch (degrees, negative = looking down) tried with them
-YAW_VOTERS = 16  # voters used to pick the turn model (each candidate costs two flows per voter)  # pairs used to calibrate c
+YAW_VOTERS = 16  # voters used to pick the turn model (candidates are compared on the warp alone: no flow)
 # Centre shifts tried for each yaw model, relative to the pure-shift estimate (which overestimates it).
 YAW_SHIFT_SCALES = np.arange(0.70, 1.051, 0.05)
 MIN_VOTES = 2.0  # below this total vote weight the video is taken to contain no turns
@@ -239,8 +239,11 @@ def calibrate_turn_shift(scorer, states: list, e_forward: np.ndarray, width: int
     out = {"turn_shift": round(c, 5), "votes": round(total, 3), "voters": len(voters), "turn_model": "shift"}
     if agree:
         # The turn's image motion is not a pure shift: it grows towards the edges by an amount
-        # set by the focal length. Pick the focal length (as a field of view) that explains the
-        # same voters best; "shift" (infinite focal length) stays if nothing beats it.
+        # set by the focal length. Pick the focal length (as a field of view) and pitch that
+        # explain the same voters best, each with its own centre shift (c above, fitted as a pure
+        # shift, overestimates it; keeping c for every lens favoured a too narrow lens, whose
+        # turns then lost to forward on repetitive textures such as plank walls). The best lens
+        # must then beat "shift" (infinite focal length) with flow, as the turns will be scored.
         sub = agree[:YAW_VOTERS]
         coarse = (np.inf, None, 0.0, c)
         for fov in YAW_FOVS:
