@@ -79,7 +79,7 @@ def test_appendix_inference_rule_and_repeats(run, epsilon):
     root, run_dir = run
     scene = Dataset(root).scenes()[0]
     frames, actions = scene.frames(), scene.actions
-    policy = NoloPolicy(run_dir, epsilon=epsilon, stop_threshold=1.0, seed=1, update_every_frame=False)
+    policy = NoloPolicy(run_dir, epsilon=epsilon, stop_threshold=1.0, seed=1, update_every_frame=False, unstick=False)
     outs = counting(policy, "step")
     policy.reset(frames, frames[-1], actions)
     produced, decisions = [], []
@@ -169,7 +169,7 @@ def test_unstick_turns_after_a_blocked_forward(run):
     root, run_dir = run
     scene = Dataset(root).scenes()[0]
     frames, actions = scene.frames(), scene.actions
-    plain, unstick = NoloPolicy(run_dir, stop_threshold=1.0), NoloPolicy(run_dir, stop_threshold=1.0, unstick=True)
+    plain, unstick = NoloPolicy(run_dir, stop_threshold=1.0, unstick=False), NoloPolicy(run_dir, stop_threshold=1.0)
     for p in (plain, unstick):
         p.reset(frames, frames[-1], actions)
         p._decide = lambda obs: int(Action.MOVE_FORWARD)  # a policy that always walks ahead

@@ -13,8 +13,10 @@ A^beta = {a : pi(a) / max pi > beta} (beta = 0.5); with probability epsilon (0.9
 allowed action with the highest Q, otherwise a uniformly random allowed one; the chosen
 semantic action runs for its repeat count; STOP as soon as the termination head's stop
 probability exceeds `stop_threshold`. Frames of any resolution are resized to the model's.
-`unstick=True` adds the authors' RoboTHOR rule (not in the paper): when a MoveForward left
-the frame unchanged (blocked) and would be repeated, a random turn is taken instead.
+`unstick` (on by default) is the authors' RoboTHOR evaluation rule, not in the paper: when a
+MoveForward left the frame unchanged (blocked) and would be repeated, a random turn is taken
+instead. The policy is trained without blocked moves (train.drop_blocked), so it has never
+seen one; a body stuck on a corner that the camera cannot see would otherwise push forever.
 
 While a semantic action's repeats run, every observation still goes through one recurrent step
 (its decision unused), because training updated the state on every frame of a video; a state
@@ -89,7 +91,7 @@ class NoloPolicy:
 
     def __init__(self, run_dir: str | os.PathLike, device: str = "cpu", beta: float = 0.5, epsilon: float = 0.999,
                  stop_threshold: float = 0.5, seed: int = 0, label_backend: str = "dis", num_threads: int | None = 1,
-                 unstick: bool = False, update_every_frame: bool = True):
+                 unstick: bool = True, update_every_frame: bool = True):
         from nolo.training.inference import NavigationPolicy
 
         if not 0.0 <= beta < 1.0:
