@@ -59,6 +59,9 @@ class BenchmarkConfig:
     """Training preset of every run."""
     train_overrides: str = ""
     """Extra key=value training settings for every run, e.g. "train.steps=3000"."""
+    splits: tuple[str, ...] | None = None
+    """Only these test splits ("family/split", e.g. "apartments/unseen_room"); None: every
+    test split of the training families."""
     protocol: str = "both"
     """Start protocol(s): random, trajectory or both."""
     success: str = "visible"
@@ -157,7 +160,8 @@ def run_benchmark(dataset_root: str | Path, out: str | Path, cfg: BenchmarkConfi
     for family in cfg.families:
         methods = {m: specs(family, m) for m in cfg.methods}
         methods.update({b: BASELINES[b] for b in cfg.baselines})
-        splits = present([f"{family}/{s}" for s in TEST_SPLITS[family]])
+        splits = present([f"{family}/{s}" for s in TEST_SPLITS[family]
+                          if cfg.splits is None or f"{family}/{s}" in cfg.splits])
         if not splits:
             continue
         stage(f"evaluate {len(methods)} methods on {', '.join(splits)}")
@@ -167,7 +171,7 @@ def run_benchmark(dataset_root: str | Path, out: str | Path, cfg: BenchmarkConfi
     if cfg.cross_domain and "NOLO" in cfg.methods:
         for family in cfg.families:
             split = CROSS_DOMAIN[family]
-            if not present([split]):
+            if (cfg.splits is not None and split not in cfg.splits) or not present([split]):
                 continue
             name = f"NOLO trained on {family}"
             methods = {name: specs(family, "NOLO")}

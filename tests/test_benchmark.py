@@ -38,7 +38,8 @@ def test_benchmark_trains_every_seed_evaluates_and_resumes(sim, two_scenes, tmp_
     cfg = BenchmarkConfig(
         families=("apartments",), methods=("NOLO", "NOLO(M)"), baselines=("Random",), seeds=(0, 1),
         train_overrides=TINY_OVERRIDES + " train.steps=2 train.checkpoint_every=2",
-        protocol="random", max_steps=8, max_episodes=1, cross_domain=False, workers=1,
+        splits=("apartments/unseen_layout",), protocol="random", max_steps=8, max_episodes=1, cross_domain=False,
+        workers=1,
     )
     out = tmp_path / "bench"
     logs = []
