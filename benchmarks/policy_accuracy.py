@@ -1,0 +1,72 @@
+"""Offline action accuracy of a trained policy on hindsight samples of any split.
+
+    .venv/bin/python benchmarks/policy_accuracy.py RUN_DIR DATASET [--split unseen_room] [--batches 8]
+
+Samples are built exactly as in training (goal = a frame of the video, observations = the
+`horizon` frames before it, teacher-forced), from the split's own videos and pseudo labels.
+Prints the confusion of the primitive action (forward / left / right) chosen by the policy
+head's argmax and by the inference rule (A^beta, then argmax Q), and the mean stop
+probability at the goal step and elsewhere. It tells what the policy can recognise,
+separately from how it fares in closed loop.
+"""
+
+from __future__ import annotations
+
+import argparse
+
+import numpy as np
+import torch
+
+from nolo.actions import ACTION_NAMES
+from nolo.model.vn_bert import allowed_actions
+from nolo.training.data import Sampler, TrainingData
+from nolo.training.trainer import load_policy
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("run_dir")
+    ap.add_argument("dataset")
+    ap.add_argument("--split", default="unseen_room")
+    ap.add_argument("--batches", type=int, default=8)
+    ap.add_argument("--batch-size", type=int, default=16)
+    ap.add_argument("--seed", type=int, default=5)
+    args = ap.parse_args()
+    torch.set_num_threads(1)
+    model, cfg = load_policy(args.run_dir)
+    cfg.train.split = args.split
+    data = TrainingData(cfg, args.dataset, log=lambda m: None)
+    sampler = Sampler(data, cfg, seed=args.seed)
+    head = np.zeros((3, 3), int)
+    rule = np.zeros((3, 3), int)
+    stop_goal, stop_other = [], []
+    with torch.no_grad():
+        for _ in range(args.batches):
+            b = sampler.sample(args.batch_size, augment=False)
+            memory = model.encode_context(model.embed_frames(b["ctx_inputs"]), b["ctx_actions"], b["ctx_mask"])
+            out = model.unroll(memory.select(b["group"]), model.embed_frames(b["obs_inputs"]), b["goal"])
+            logits, q = out["logits"], out["q"]
+            allowed = allowed_actions(logits.reshape(-1, logits.shape[-1]), cfg.train.bcq_beta).reshape(logits.shape)
+            true = (b["actions"] // 3).numpy().ravel()  # semantic class -> primitive action
+            by_head = (logits.argmax(-1) // 3).numpy().ravel()
+            by_rule = (q.masked_fill(~allowed, float("-inf")).argmax(-1) // 3).numpy().ravel()
+            np.add.at(head, (true, by_head), 1)
+            np.add.at(rule, (true, by_rule), 1)
+            p_stop = out["termination"].softmax(-1)[..., 1]
+            stop_goal.append(p_stop[:, -1].numpy())
+            stop_other.append(p_stop[:, :-1].numpy().ravel())
+    names = [ACTION_NAMES[a] for a in range(3)]
+    print(f"# Offline action accuracy: {args.run_dir} on {args.split} ({head.sum()} steps)\n")
+    for title, m in (("policy head argmax", head), ("inference rule (A^beta, argmax Q)", rule)):
+        print(f"**{title}**: {100 * np.trace(m) / m.sum():.1f} %\n")
+        print("| true \\ chosen | " + " | ".join(names) + " | recall |")
+        print("|---" * (len(names) + 2) + "|")
+        for i, n in enumerate(names):
+            print(f"| {n} | " + " | ".join(str(v) for v in m[i]) + f" | {100 * m[i, i] / max(m[i].sum(), 1):.1f} % |")
+        print()
+    print(f"stop probability: {np.concatenate(stop_goal).mean():.3f} at the goal step, "
+          f"{np.concatenate(stop_other).mean():.3f} elsewhere")
+
+
+if __name__ == "__main__":
+    main()
