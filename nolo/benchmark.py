@@ -55,6 +55,9 @@ class BenchmarkConfig:
     """Baselines evaluated beside them (names of BASELINES)."""
     seeds: tuple[int, ...] = (0, 1, 2)
     """Training seeds per method; tables give the mean and std over them."""
+    ablation_seeds: tuple[int, ...] | None = None
+    """Seeds of the learned methods other than NOLO (None: the same as ``seeds``); fewer saves
+    compute where only NOLO's spread is needed."""
     preset: str = "cpu"
     """Training preset of every run."""
     train_overrides: str = ""
@@ -89,8 +92,11 @@ class BenchmarkConfig:
         unknown = [f for f in self.families if f not in TEST_SPLITS]
         if unknown:
             raise ValueError(f"unknown family {', '.join(unknown)}; choose from {', '.join(TEST_SPLITS)}")
-        if not self.seeds:
+        if not self.seeds or (self.ablation_seeds is not None and not self.ablation_seeds):
             raise ValueError("at least one training seed is needed")
+
+    def seeds_of(self, method: str) -> tuple[int, ...]:
+        return self.seeds if method == "NOLO" or self.ablation_seeds is None else self.ablation_seeds
 
 
 def slug(name: str) -> str:
@@ -146,14 +152,14 @@ def run_benchmark(dataset_root: str | Path, out: str | Path, cfg: BenchmarkConfi
         for method in cfg.methods:
             extra = LEARNED[method]
             labels = "" if "train.labels=" in extra else f"train.labels={cfg.labels}"
-            for seed in cfg.seeds:
+            for seed in cfg.seeds_of(method):
                 rd = run_dir(out, family, method, seed)
                 stage(f"train {method} on {family}, seed {seed} -> {rd}")
                 overrides = f"train.family={family} train.seed={seed} {labels} {extra} {cfg.train_overrides}"
                 train(cfg.preset, dataset_root, rd, overrides=overrides.split())
 
     def specs(family: str, method: str) -> list[dict]:
-        return [{"kind": "nolo", "run_dir": str(run_dir(out, family, method, s))} for s in cfg.seeds]
+        return [{"kind": "nolo", "run_dir": str(run_dir(out, family, method, s))} for s in cfg.seeds_of(method)]
 
     # 3. in-domain evaluation, then cross-domain
     results = {}
@@ -191,7 +197,7 @@ def write_markdown(out: Path, cfg: BenchmarkConfig, results: dict, seconds: floa
     from nolo.fileio import write_text
 
     lines = ["# nolo benchmark", "",
-             f"Seeds {list(cfg.seeds)}, preset `{cfg.preset}` {cfg.train_overrides}, protocol {cfg.protocol}, "
+             f"Seeds {list(cfg.seeds)} (NOLO), {list(cfg.seeds_of('NOLO-C'))} (the other learned methods), preset `{cfg.preset}` {cfg.train_overrides}, protocol {cfg.protocol}, "
              f"success {cfg.success}, budget {cfg.max_steps} steps, "
              f"{'all episodes' if cfg.max_episodes is None else f'{cfg.max_episodes} episodes per scene and protocol'}; "
              f"{seconds / 60:.1f} min wall (including the stages resumed from earlier runs).", ""]

@@ -36,7 +36,7 @@ def test_unknown_names_are_refused():
 
 def test_benchmark_trains_every_seed_evaluates_and_resumes(sim, two_scenes, tmp_path):
     cfg = BenchmarkConfig(
-        families=("apartments",), methods=("NOLO", "NOLO(M)"), baselines=("Random",), seeds=(0, 1),
+        families=("apartments",), methods=("NOLO", "NOLO(M)"), baselines=("Random",), seeds=(0, 1), ablation_seeds=(0,),
         train_overrides=TINY_OVERRIDES + " train.steps=2 train.checkpoint_every=2",
         splits=("apartments/unseen_layout",), protocol="random", max_steps=8, max_episodes=1, cross_domain=False,
         workers=1,
@@ -44,14 +44,15 @@ def test_benchmark_trains_every_seed_evaluates_and_resumes(sim, two_scenes, tmp_
     out = tmp_path / "bench"
     logs = []
     result = run_benchmark(two_scenes, out, cfg, log=logs.append, sim=sim)
-    for method in cfg.methods:
-        for seed in cfg.seeds:
+    for method, seeds in (("NOLO", (0, 1)), ("NOLO(M)", (0,))):
+        for seed in seeds:
             assert (run_dir(out, "apartments", method, seed) / "checkpoint" / "model.safetensors").is_file()
+    assert not run_dir(out, "apartments", "NOLO(M)", 1).exists()
     assert (two_scenes / "apartments-t01-l1" / "labels" / "matching.json").is_file()  # NOLO(M)'s labels were made
     text = Path(result["markdown"]).read_text()
     assert "NOLO(M)" in text and "Random" in text and "comparison" in text
-    # 2 learned methods x 2 seeds + random, 1 episode each
-    assert result["results"]["apartments"]["episodes"] == 5
+    # NOLO x 2 seeds + NOLO(M) x 1 seed + random, 1 episode each
+    assert result["results"]["apartments"]["episodes"] == 4
     # a second call trains and runs nothing again
     before = (out / "results" / "apartments" / "results.jsonl").read_text()
     run_benchmark(two_scenes, out, cfg, log=logs.append, sim=sim)
