@@ -21,7 +21,7 @@ from __future__ import annotations
 
 import re
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 
 # The learned methods: training overrides on top of the preset. NOLO(M) learns from keypoint-
@@ -79,8 +79,6 @@ class BenchmarkConfig:
     """Evaluation worker processes."""
     labels: str = "dis"
     """Pseudo labels of the learned methods (NOLO(M) and the oracle use their own)."""
-    extra: dict = field(default_factory=dict)
-    """Reserved for callers: stored in benchmark.md's header."""
 
     def validate(self) -> None:
         unknown = [m for m in self.methods if m not in LEARNED]
@@ -94,6 +92,10 @@ class BenchmarkConfig:
             raise ValueError(f"unknown family {', '.join(unknown)}; choose from {', '.join(TEST_SPLITS)}")
         if not self.seeds or (self.ablation_seeds is not None and not self.ablation_seeds):
             raise ValueError("at least one training seed is needed")
+        known = [f"{f}/{s}" for f, splits in TEST_SPLITS.items() for s in splits]
+        unknown = [s for s in self.splits or () if s not in known]
+        if unknown:
+            raise ValueError(f"unknown test split(s) {', '.join(unknown)}; choose from {', '.join(known)}")
 
     def seeds_of(self, method: str) -> tuple[int, ...]:
         return self.seeds if method == "NOLO" or self.ablation_seeds is None else self.ablation_seeds
@@ -112,6 +114,7 @@ def run_benchmark(dataset_root: str | Path, out: str | Path, cfg: BenchmarkConfi
                   sim=None) -> dict:
     """Train and evaluate everything `cfg` names; returns {"markdown": path, "results": {...}}.
     `sim`: a simulator to evaluate in (single-worker runs in a process that already holds one)."""
+    from nolo.data.dataset import Dataset
     from nolo.evaluation import evaluate
     from nolo.labeling import label_dataset
     from nolo.training import train
@@ -123,8 +126,6 @@ def run_benchmark(dataset_root: str | Path, out: str | Path, cfg: BenchmarkConfi
 
     def stage(text: str) -> None:
         log(f"[benchmark {time.time() - t0:7.0f} s] {text}")
-
-    from nolo.data.dataset import Dataset
 
     ds = Dataset(dataset_root)
     # 1. labels every method needs, train and test scenes alike: a run's own label source also
@@ -197,7 +198,7 @@ def write_markdown(out: Path, cfg: BenchmarkConfig, results: dict, seconds: floa
     from nolo.fileio import write_text
 
     lines = ["# nolo benchmark", "",
-             f"Seeds {list(cfg.seeds)} (NOLO), {list(cfg.seeds_of('NOLO-C'))} (the other learned methods), preset `{cfg.preset}` {cfg.train_overrides}, protocol {cfg.protocol}, "
+             f"Seeds {list(cfg.seeds)} (NOLO), {list(cfg.ablation_seeds or cfg.seeds)} (the other learned methods), preset `{cfg.preset}` {cfg.train_overrides}, protocol {cfg.protocol}, "
              f"success {cfg.success}, budget {cfg.max_steps} steps, "
              f"{'all episodes' if cfg.max_episodes is None else f'{cfg.max_episodes} episodes per scene and protocol'}; "
              f"{seconds / 60:.1f} min wall (including the stages resumed from earlier runs).", ""]

@@ -32,6 +32,8 @@ def test_unknown_names_are_refused():
         BenchmarkConfig(methods=("NOLO-X",)).validate()
     with pytest.raises(ValueError, match="unknown family"):
         BenchmarkConfig(families=("castles",)).validate()
+    with pytest.raises(ValueError, match="unknown test split"):
+        BenchmarkConfig(splits=("unseen_room",)).validate()  # needs the family: apartments/unseen_room
 
 
 def test_benchmark_trains_every_seed_evaluates_and_resumes(sim, two_scenes, tmp_path):

@@ -15,7 +15,7 @@ from nolo.actions import ACTION_NAMES
 from nolo.data.dataset import Dataset, DatasetError, Labels, SceneRecord, labels_path, read_labels, write_labels
 from nolo.labeling.flow import FlowBackend, available_backends, get_backend
 from nolo.labeling.matching import MATCHERS, MatchScorer
-from nolo.labeling.rule import STATIC_MAD, DenseScorer, PairDetails, label_pairs
+from nolo.labeling.rule import DenseScorer, PairDetails, label_pairs, static_flags
 
 LABELER_VERSION = 2  # 2: label files carry the per-pair no-motion flags
 DEFAULT_BACKEND = "dis"
@@ -173,8 +173,7 @@ def static_pairs(source) -> np.ndarray:
     """(N-1,) bool: True where two adjacent frames are the same picture (a blocked move), by the
     labeler's own no-motion test, on a video file or frames."""
     outs, _, _ = load_frames(source, [STATIC_WIDTH])
-    small = outs[0]
-    return np.array([cv2.absdiff(small[t], small[t + 1]).mean() < STATIC_MAD for t in range(len(small) - 1)], dtype=bool)
+    return static_flags(outs[0])
 
 
 def default_label_name(backend) -> str:

@@ -302,6 +302,11 @@ def turn_hypotheses(calib: dict[str, Any]) -> list[tuple[str, Any]]:
     return [("shift", c), ("shift", -c)]
 
 
+def static_flags(frames: list[np.ndarray]) -> np.ndarray:
+    """(N-1,) bool: adjacent grey frames that are (almost) the same picture (a blocked move)."""
+    return np.array([_mad(frames[t], frames[t + 1]) < STATIC_MAD for t in range(len(frames) - 1)], dtype=bool)
+
+
 def label_pairs(frames: list[np.ndarray], scorer, static_frames: list[np.ndarray] | None = None):
     """Label every adjacent pair of grayscale frames; returns (actions, confidence, PairDetails).
 
@@ -311,7 +316,7 @@ def label_pairs(frames: list[np.ndarray], scorer, static_frames: list[np.ndarray
     n = len(frames) - 1
     small = static_frames if static_frames is not None else frames
     width = frames[0].shape[1]
-    static = np.array([_mad(small[t], small[t + 1]) < STATIC_MAD for t in range(n)], dtype=bool)
+    static = static_flags(small)
     errors = np.full((n, 3), np.nan)
     states: list = [None] * n
     near = [("zoom", FORWARD_ZOOMS[0])]

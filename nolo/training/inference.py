@@ -60,7 +60,7 @@ class NavigationPolicy:
         frames, actions = np.asarray(frames), np.asarray(actions)
         if frames.ndim != 4 or len(actions) != len(frames) - 1:
             raise ValueError(f"need frames (N, H, W, 3) and N-1 actions, got {frames.shape} and {actions.shape}")
-        if getattr(self.cfg.train, "drop_blocked", False):
+        if self.cfg.train.drop_blocked:
             # the context as the policy was trained on it: blocked moves removed (see training/data.py)
             from nolo.labeling import static_pairs
 
