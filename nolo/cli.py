@@ -79,6 +79,8 @@ def label(
     name: str | None = typer.Option(None, help="Label set name (default: the backend's); scenes get labels/<name>.json."),
     weights: Path | None = typer.Option(None, help="Local weights file for a learned flow backend (raft_small, raft_large)."),
     width: int | None = typer.Option(None, help="Working width in pixels for the decision rule (default: the backend's)."),
+    family: str | None = typer.Option(None, help="In a dataset folder: only the scenes of this family (apartments, buildings)."),
+    split: str | None = typer.Option(None, help="In a dataset folder: only the scenes of this split (train, unseen_room, ...)."),
 ) -> None:
     """Label pseudo actions between adjacent frames from the pixels alone (resumable)."""
     from nolo.data.dataset import DatasetError
@@ -94,7 +96,7 @@ def label(
             _fail(f"weights file not found: {weights}")
         options["backend_options"] = {"weights": str(weights)}
     try:
-        summary = label_path(path, backend, overwrite=overwrite, **options)
+        summary = label_path(path, backend, overwrite=overwrite, family=family, split=split, **options)
     except (LabelingError, DatasetError, ValueError) as exc:
         _fail(str(exc))
     kind = summary.pop("kind")

@@ -25,6 +25,7 @@ def test_bad_input_is_one_line_with_exit_code_2(tmp_path):
         ["info", str(tmp_path / "missing")],
         ["map", str(tmp_path / "missing")],
         ["label", str(tmp_path / "missing.mp4")],
+        ["label", str(tmp_path), "--family", "castles"],
         ["train", "--data", str(tmp_path / "missing"), "--run", str(tmp_path / "run")],
         ["train", "--data", str(tmp_path), "--run", str(tmp_path / "run"), "model.no_such_field=1"],
         ["eval", str(tmp_path / "missing"), "--out", str(tmp_path / "res"), "--method", "random=random"],

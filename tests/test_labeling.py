@@ -343,6 +343,13 @@ def test_scene_and_dataset_labeling_never_read_ground_truth(tmp_path, walk85, mo
     # A second label set under another name sits beside the first.
     label_scene(scene, "farneback")
     assert scene.has_labels("farneback") and scene.has_labels("dis")
+    # A family / split filter keeps a dataset's matching scenes, and says so when none match.
+    only = label_path(tmp_path, "dis", family="apartments", split="train", progress=False)
+    assert only["kind"] == "dataset" and only["scenes"] == 2
+    with pytest.raises(ValueError, match="no scenes of family 'buildings'"):
+        label_path(tmp_path, "dis", family="buildings", progress=False)
+    with pytest.raises(ValueError, match="not one"):
+        label_path(tmp_path / "apartments-t01-l1", family="apartments")
 
 
 def test_error_messages_name_the_file(tmp_path):

@@ -279,15 +279,21 @@ def label_path(
     *,
     overwrite: bool = False,
     progress: bool = True,
+    family: str | None = None,
+    split: str | None = None,
     **kwargs: Any,
 ) -> dict[str, Any]:
     """What `nolo label PATH --backend B` does: a dataset folder, one scene folder, or a video file.
+    ``family`` / ``split`` keep a dataset's scenes of that family / split only.
 
     Returns a summary dict: {"kind": "dataset"|"scene"|"video", ...}.
     """
     path = Path(path)
     if not path.exists():
         raise UnreadableVideoError(f"no such video file or dataset folder: {path}")
+    is_dataset = path.is_dir() and not (path / "meta.json").is_file()
+    if (family or split) and not is_dataset:
+        raise ValueError(f"--family and --split select scenes of a dataset folder; {path} is not one")
     if path.is_file():
         out = label_video_file(path, backend, **kwargs)
         labels = read_labels(out)
@@ -295,6 +301,10 @@ def label_path(
     if path.is_dir() and (path / "meta.json").is_file():
         labels = label_scene(path, backend, overwrite=overwrite, **kwargs)
         return {"kind": "scene", "labels_path": str(labels_path(path, labels.name)), "counts": labels.info.get("counts")}
-    if path.is_dir():
-        return {"kind": "dataset", **label_dataset(path, backend, overwrite=overwrite, progress=progress, **kwargs)}
+    if is_dataset:
+        if (family or split) and not Dataset(path).scene_ids(family=family, split=split):
+            wanted = " ".join(f"{k} {v!r}" for k, v in (("family", family), ("split", split)) if v)
+            raise ValueError(f"no scenes of {wanted} in {path}")
+        summary = label_dataset(path, backend, overwrite=overwrite, progress=progress, family=family, split=split, **kwargs)
+        return {"kind": "dataset", **summary}
     raise UnreadableVideoError(f"not a video file, scene folder or dataset folder: {path}")
