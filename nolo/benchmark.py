@@ -77,6 +77,8 @@ class BenchmarkConfig:
     """Also evaluate NOLO trained on one family on the other family's test split."""
     workers: int = 2
     """Evaluation worker processes."""
+    train_jobs: int = 0
+    """Training runs side by side, one process each (0: one per CPU core on the CPU, one on a GPU)."""
     labels: str = "dis"
     """Pseudo labels of the learned methods (NOLO(M) and the oracle use their own)."""
 
@@ -92,6 +94,8 @@ class BenchmarkConfig:
             raise ValueError(f"unknown family {', '.join(unknown)}; choose from {', '.join(TEST_SPLITS)}")
         if not self.seeds or (self.ablation_seeds is not None and not self.ablation_seeds):
             raise ValueError("at least one training seed is needed")
+        if self.train_jobs < 0:
+            raise ValueError(f"train_jobs must be >= 0 (0: one per CPU core), got {self.train_jobs}")
         known = [f"{f}/{s}" for f, splits in TEST_SPLITS.items() for s in splits]
         unknown = [s for s in self.splits or () if s not in known]
         if unknown:
@@ -117,7 +121,7 @@ def run_benchmark(dataset_root: str | Path, out: str | Path, cfg: BenchmarkConfi
     from nolo.data.dataset import Dataset
     from nolo.evaluation import evaluate
     from nolo.labeling import label_dataset
-    from nolo.training import train
+    from nolo.training.jobs import TrainJob, default_train_jobs, train_runs
 
     cfg = cfg or BenchmarkConfig()
     cfg.validate()
@@ -148,16 +152,17 @@ def run_benchmark(dataset_root: str | Path, out: str | Path, cfg: BenchmarkConfi
                 stage(f"no scene of {s} in {dataset_root}: skipped")
         return keep
 
-    # 2. training runs
+    # 2. training runs, side by side
+    jobs = []
     for family in cfg.families:
         for method in cfg.methods:
             extra = LEARNED[method]
             labels = "" if "train.labels=" in extra else f"train.labels={cfg.labels}"
             for seed in cfg.seeds_of(method):
-                rd = run_dir(out, family, method, seed)
-                stage(f"train {method} on {family}, seed {seed} -> {rd}")
                 overrides = f"train.family={family} train.seed={seed} {labels} {extra} {cfg.train_overrides}"
-                train(cfg.preset, dataset_root, rd, overrides=overrides.split())
+                jobs.append(TrainJob(f"{method} on {family}, seed {seed}", dataset_root,
+                                     run_dir(out, family, method, seed), cfg.preset, overrides.split()))
+    train_runs(jobs, workers=cfg.train_jobs or default_train_jobs(), log=stage)
 
     def specs(family: str, method: str) -> list[dict]:
         return [{"kind": "nolo", "run_dir": str(run_dir(out, family, method, s))} for s in cfg.seeds_of(method)]

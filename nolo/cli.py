@@ -225,6 +225,7 @@ def benchmark(
     max_episodes: int | None = typer.Option(None, help="Only N episodes per scene and protocol."),
     cross_domain: bool = typer.Option(True, help="Also test NOLO across families."),
     workers: int = typer.Option(0, help="Evaluation worker processes (0: one per CPU core)."),
+    train_jobs: int = typer.Option(0, help="Training runs side by side, one process each (0: one per CPU core; one on a GPU)."),
 ) -> None:
     """The full protocol: train every method with several seeds, evaluate them all, gather the tables."""
     from nolo.benchmark import BASELINES, LEARNED, BenchmarkConfig, run_benchmark
@@ -242,6 +243,7 @@ def benchmark(
         max_episodes=max_episodes,
         cross_domain=cross_domain,
         workers=workers or _cpu_count(),
+        train_jobs=train_jobs,
     )
     try:
         result = run_benchmark(dataset, out, cfg, log=typer.echo)

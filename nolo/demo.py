@@ -45,7 +45,7 @@ def run_demo(out: str | Path, cfg: DemoConfig | None = None, log=print) -> dict:
     from nolo.evaluation import evaluate
     from nolo.labeling import label_dataset
     from nolo.simulator.protocol import SimulatorConfig
-    from nolo.training import train
+    from nolo.training.jobs import TrainJob, train_runs
 
     cfg = cfg or DemoConfig()
     out = Path(out)
@@ -72,16 +72,15 @@ def run_demo(out: str | Path, cfg: DemoConfig | None = None, log=print) -> dict:
     agree = [float((sc.labels("dis").actions == sc.actions).mean()) for sc in scenes]
     log(f"        label accuracy against the simulator's true actions: {100 * sum(agree) / len(agree):.1f} % (the labeler never reads them)")
 
-    runs = {}
-    for name, extra in (("nolo", ""), ("nolo-c", " model.use_context=false")):
-        stage(f"3/5 training {name} ({cfg.train_steps} updates of the cpu preset on pseudo labels)")
-        run_dir = out / "runs" / name
-        result = train("cpu", data, run_dir, overrides=f"train.steps={cfg.train_steps} train.labels=dis{extra}")
-        runs[name] = run_dir
+    stage(f"3/5 training NOLO and NOLO-C side by side ({cfg.train_steps} updates of the cpu preset on pseudo labels)")
+    runs = {name: out / "runs" / name for name in ("nolo", "nolo-c")}
+    jobs = [TrainJob(name, data, runs[name], "cpu", f"train.steps={cfg.train_steps} train.labels=dis{extra}".split())
+            for name, extra in (("nolo", ""), ("nolo-c", " model.use_context=false"))]
+    for job, result in zip(jobs, train_runs(jobs, workers=max(1, min(cfg.workers, len(jobs))), log=lambda m: log(f"        {m}")), strict=True):
         hist = result.get("history") or []
         if hist:
             first, last = hist[0], hist[-1]
-            log(f"        action loss {first.get('action', float('nan')):.3f} -> {last.get('action', float('nan')):.3f} over {last['step']} updates")
+            log(f"        {job.name}: action loss {first.get('action', float('nan')):.3f} -> {last.get('action', float('nan')):.3f} over {last['step']} updates")
 
     stage(f"4/5 evaluating NOLO, NOLO-C and a random policy on {len(cfg.test_scenes)} unseen scenes")
     methods = {

@@ -41,7 +41,7 @@ def test_benchmark_trains_every_seed_evaluates_and_resumes(sim, two_scenes, tmp_
         families=("apartments",), methods=("NOLO", "NOLO(M)"), baselines=("Random",), seeds=(0, 1), ablation_seeds=(0,),
         train_overrides=TINY_OVERRIDES + " train.steps=2 train.checkpoint_every=2",
         splits=("apartments/unseen_layout",), protocol="random", max_steps=8, max_episodes=1, cross_domain=False,
-        workers=1,
+        workers=1, train_jobs=2,
     )
     out = tmp_path / "bench"
     logs = []
@@ -55,6 +55,7 @@ def test_benchmark_trains_every_seed_evaluates_and_resumes(sim, two_scenes, tmp_
     assert "NOLO(M)" in text and "Random" in text and "comparison" in text
     # NOLO x 2 seeds + NOLO(M) x 1 seed + random, 1 episode each
     assert result["results"]["apartments"]["episodes"] == 4
+    assert any("3 runs, 2 at a time" in m for m in logs)
     # a second call trains and runs nothing again
     before = (out / "results" / "apartments" / "results.jsonl").read_text()
     run_benchmark(two_scenes, out, cfg, log=logs.append, sim=sim)
