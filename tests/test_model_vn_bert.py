@@ -156,6 +156,10 @@ def test_select_action_masks_q_with_the_policy():
     g = torch.Generator().manual_seed(0)
     acts = torch.cat([select_action(out, epsilon=0.0, generator=g)[0] for _ in range(50)])
     assert len(set(acts.tolist())) > 3  # epsilon 0: uniformly random
+    # a BC run ranks the allowed actions by its policy (its Q head never trained)
+    assert select_action(out, beta=0.5, epsilon=1.0, rank_by="policy")[0].item() == 0
+    with pytest.raises(ValueError, match="rank_by"):
+        select_action(out, rank_by="value")
 
 
 def test_a_pretrained_visual_encoder_keeps_its_weights():

@@ -195,3 +195,22 @@ def test_a_context_file_seen_before_is_not_decoded_again(run, monkeypatch):
     assert len(decodes) == 1 and policy.context_encodings == 1
     policy.reset(scene.video_path, frames[3], scene.actions[::-1].copy())  # other labels: a new context
     assert policy.context_encodings == 2
+
+
+def test_bc_runs_rank_allowed_actions_by_the_policy(run, tmp_path):
+    root, run_dir = run
+    assert NoloPolicy(run_dir).rank_by == "q"
+    bc = tmp_path / "bc"
+    train("cpu", root, bc, TINY_OVERRIDES + " train.labels=ground_truth train.steps=2 train.bc_only=true")
+    assert NoloPolicy(bc).rank_by == "policy" and NoloPolicy(bc, rank_by="q").rank_by == "q"
+    with pytest.raises(ValueError, match="rank_by"):
+        NoloPolicy(run_dir, rank_by="value")
+    # the decision is the allowed action with the highest policy logit
+    policy = NoloPolicy(bc, epsilon=1.0)
+    sc = Dataset(root).scenes()[0]
+    frames = sc.frames()
+    policy.reset(frames, frames[-1], context_actions=sc.actions)
+    seen = counting(policy, "step")
+    policy.act(frames[0])
+    logits = seen[-1].logits[0]
+    assert policy.last_semantic == int(logits.argmax()) or policy.last_semantic is None

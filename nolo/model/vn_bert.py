@@ -500,21 +500,39 @@ def allowed_actions(logits: Tensor, beta: float) -> Tensor:
     return probs / probs.max(-1, keepdim=True).values > beta
 
 
+RANK_BY = ("q", "policy")
+
+
+def action_scores(out: StepOutput, rank_by: str) -> Tensor:
+    """What the allowed actions are ranked by: the Q head (BCQ, eq. 4) or the policy logits."""
+    if rank_by not in RANK_BY:
+        raise ValueError(f"rank_by must be one of {RANK_BY}, got {rank_by!r}")
+    return out.q if rank_by == "q" else out.logits
+
+
+def default_rank_by(bc_only: bool) -> str:
+    """BC runs never trained their Q head: rank by the policy; every other run by Q."""
+    return "policy" if bc_only else "q"
+
+
 def select_action(
     out: StepOutput,
     beta: float = 0.5,
     epsilon: float = 0.999,
     stop_threshold: float = 0.5,
     generator: torch.Generator | None = None,
+    rank_by: str = "q",
 ) -> tuple[Tensor, Tensor]:
     """The paper's inference rule (appendix "Policy Inference").
 
     With probability ``epsilon`` take the argmax of Q over A^beta, otherwise a uniformly random
     semantic action; stop when the termination head's stop probability exceeds ``stop_threshold``.
-    Returns (semantic class (B,), stop (B,) bool).
+    ``rank_by="policy"`` ranks by the policy's own logits instead: a run trained without
+    Q-learning (BC) has an untrained Q head. Returns (semantic class (B,), stop (B,) bool).
     """
     allowed = allowed_actions(out.logits, beta)
-    greedy = out.q.masked_fill(~allowed, float("-inf")).argmax(-1)
+    score = action_scores(out, rank_by)
+    greedy = score.masked_fill(~allowed, float("-inf")).argmax(-1)
     B, A = out.q.shape
     rand = torch.randint(0, A, (B,), generator=generator, device=out.q.device)
     explore = torch.rand(B, generator=generator, device=out.q.device) >= epsilon

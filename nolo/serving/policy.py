@@ -35,6 +35,7 @@ import numpy as np
 import torch
 
 from nolo.actions import Action, from_semantic
+from nolo.model.vn_bert import RANK_BY, default_rank_by
 
 CONTEXT_CACHE_SIZE = 4
 
@@ -91,7 +92,7 @@ class NoloPolicy:
 
     def __init__(self, run_dir: str | os.PathLike, device: str = "cpu", beta: float = 0.5, epsilon: float = 0.999,
                  stop_threshold: float = 0.5, seed: int = 0, label_backend: str = "dis", num_threads: int | None = 1,
-                 unstick: bool = True, update_every_frame: bool = True):
+                 unstick: bool = True, update_every_frame: bool = True, rank_by: str | None = None):
         from nolo.training.inference import NavigationPolicy
 
         if not 0.0 <= beta < 1.0:
@@ -104,6 +105,10 @@ class NoloPolicy:
         self._net = NavigationPolicy(run_dir, device=device, beta=beta, epsilon=epsilon, stop_threshold=stop_threshold, seed=seed)
         self.model, self.cfg, self.device = self._net.model, self._net.cfg, self._net.device
         self.beta, self.epsilon, self.stop_threshold = float(beta), float(epsilon), float(stop_threshold)
+        # the allowed actions are ranked by Q (BCQ); a BC run, whose Q head never trained, by its policy
+        self.rank_by = default_rank_by(self.cfg.train.bc_only) if rank_by is None else rank_by
+        if self.rank_by not in RANK_BY:
+            raise ValueError(f"rank_by must be one of {RANK_BY}, got {rank_by!r}")
         self.label_backend = label_backend
         self.unstick = bool(unstick)
         self.update_every_frame = bool(update_every_frame)
@@ -197,7 +202,7 @@ class NoloPolicy:
         return out
 
     def _decide(self, obs: np.ndarray) -> int:
-        from nolo.model.vn_bert import allowed_actions
+        from nolo.model.vn_bert import action_scores, allowed_actions
 
         out = self._step(obs)
         self.last_stop_probability = float(out.termination.softmax(-1)[0, 1])
@@ -206,8 +211,8 @@ class NoloPolicy:
             return int(Action.STOP)
         allowed = np.flatnonzero(allowed_actions(out.logits, self.beta)[0].cpu().numpy())
         if self.rng.random() < self.epsilon:
-            q = out.q[0].cpu().numpy()
-            k = int(allowed[np.argmax(q[allowed])])
+            score = action_scores(out, self.rank_by)[0].cpu().numpy()
+            k = int(allowed[np.argmax(score[allowed])])
         else:
             k = int(self.rng.choice(allowed))
         self.last_semantic = k

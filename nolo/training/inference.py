@@ -19,7 +19,7 @@ import torch
 
 from nolo.actions import Action, from_semantic, to_semantic
 from nolo.model.encoders import build_goal_encoder, encode_frames, resize_frames
-from nolo.model.vn_bert import NO_ACTION, select_action
+from nolo.model.vn_bert import NO_ACTION, default_rank_by, select_action
 from nolo.training.data import dedup_indices, moving_frames, select_context
 from nolo.training.trainer import load_policy
 
@@ -45,6 +45,7 @@ class NavigationPolicy:
             same = (m.visual_encoder, m.visual_weights) == (m.goal_encoder, m.goal_weights)
             self.feature_encoder = self.goal_encoder if same else build_goal_encoder(m.visual_encoder, m.visual_weights).to(self.device)
         self.beta = self.cfg.train.bcq_beta if beta is None else beta
+        self.rank_by = default_rank_by(self.cfg.train.bc_only)
         self.epsilon, self.stop_threshold = epsilon, stop_threshold
         self.generator = torch.Generator(device=self.device).manual_seed(seed)
         self.memory = None
@@ -100,6 +101,6 @@ class NavigationPolicy:
         obs = self.model.embed_frames(self._visual_inputs(np.asarray(observation)[None]))
         out = self.model.step(self.memory, self.state, obs, self._goal)
         self.state = out.state
-        k, stop = select_action(out, self.beta, self.epsilon, self.stop_threshold, self.generator)
+        k, stop = select_action(out, self.beta, self.epsilon, self.stop_threshold, self.generator, self.rank_by)
         action, repeat = from_semantic(int(k))
         return PolicyStep(int(k), action, repeat, bool(stop), float(out.termination.softmax(-1)[0, 1]))
