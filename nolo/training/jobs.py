@@ -82,27 +82,24 @@ def train_runs(jobs: Sequence[TrainJob], workers: int = 1, log: Callable[[str], 
     """
     if workers < 1:
         raise ValueError(f"training workers must be >= 1, got {workers}")
-    if workers == 1 or len(jobs) <= 1:
-        from nolo.training import train
-
-        results = []
-        for job in jobs:
-            log(f"train {job.name} -> {job.run_dir}")
-            results.append(train(job.preset, job.dataset_root, job.run_dir, overrides=list(job.overrides)))
-        return results
-
     left = [i for i, job in enumerate(jobs) if not finished(job)]
     if len(left) < len(jobs):
         log(f"{len(jobs) - len(left)} of {len(jobs)} runs already trained")
-    if len(left) <= 1:  # nothing to run side by side
-        return train_runs(jobs, workers=1, log=log)
-    workers = min(workers, len(left))
-    threads = max(1, (os.cpu_count() or 1) // workers)
-    t0 = time.time()
     # a finished run returns what train() would: its step and no new history
     results: list[dict[str, Any] | None] = [
         None if i in left else {"run_dir": str(job.run_dir), "step": _step(job), "history": []} for i, job in enumerate(jobs)
     ]
+    if workers == 1 or len(left) <= 1:
+        from nolo.training import train
+
+        for i in left:
+            log(f"train {jobs[i].name} -> {jobs[i].run_dir}")
+            results[i] = train(jobs[i].preset, jobs[i].dataset_root, jobs[i].run_dir, overrides=list(jobs[i].overrides))
+        return results  # type: ignore[return-value]
+
+    workers = min(workers, len(left))
+    threads = max(1, (os.cpu_count() or 1) // workers)
+    t0 = time.time()
     ctx = multiprocessing.get_context("spawn")  # no forked torch / OpenGL state in the children
     log(f"training {len(left)} runs, {workers} at a time (losses: <run>/metrics.jsonl)")
     pool = ctx.Pool(workers)
