@@ -76,7 +76,7 @@ def run_demo(out: str | Path, cfg: DemoConfig | None = None, log=print) -> dict:
     runs = {name: out / "runs" / name for name in ("nolo", "nolo-c")}
     jobs = [TrainJob(name, data, runs[name], "cpu", f"train.steps={cfg.train_steps} train.labels=dis{extra}".split())
             for name, extra in (("nolo", ""), ("nolo-c", " model.use_context=false"))]
-    for job, result in zip(jobs, train_runs(jobs, workers=max(1, min(cfg.workers, len(jobs))), log=lambda m: log(f"        {m}")), strict=True):
+    for job, result in zip(jobs, train_runs(jobs, workers=max(1, cfg.workers), log=lambda m: log(f"        {m}")), strict=True):
         hist = result.get("history") or []
         if hist:
             first, last = hist[0], hist[-1]
