@@ -174,7 +174,11 @@ class _SmallConvNet(nn.Module):
 
 
 def _random(weights: str | None, pretrained: bool) -> FrameEncoder:
-    net = _SmallConvNet(ENCODER_DIMS["random"])
+    # A fixed init, whatever the caller's RNG state: its features are cached under the encoder's
+    # name, so every run (any seed, any process) must get the same ones.
+    with torch.random.fork_rng(devices=[]):
+        torch.manual_seed(0)
+        net = _SmallConvNet(ENCODER_DIMS["random"])
     if weights is not None:
         load_state_dict_by_order(net, load_weights_file(weights), str(weights))
     return FrameEncoder("random", net, ENCODER_DIMS["random"], (0.5, 0.5, 0.5), (0.25, 0.25, 0.25))
