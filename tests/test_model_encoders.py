@@ -1,5 +1,9 @@
 """Frame encoders: offline default weights, local weights files, the frozen-feature cache."""
 
+import fcntl
+import threading
+import time
+
 import numpy as np
 import pytest
 import torch
@@ -110,3 +114,30 @@ def test_feature_cache_computes_once_per_scene_encoder_and_resolution(tmp_path):
     scene.num_frames = 4  # a stale entry (frame count changed) is recomputed
     scene._frames = scene._frames[:4]
     assert cache.get(scene, "random", 16, None, encoder=enc).shape == (4, 256) and scene.calls == 3
+
+
+def test_feature_cache_shares_a_scene_being_encoded_by_another_process(tmp_path):
+    cache = E.FeatureCache(tmp_path)
+    scene = _FakeScene(5)
+    enc = E.build_goal_encoder("random")
+    path = cache.path(scene.scene_id, "random", 16, None)
+    # Another run holds the scene's lock (flock conflicts across open files, as across processes).
+    holder = open(path.with_name(path.name + ".lock"), "a")
+    fcntl.flock(holder, fcntl.LOCK_EX)
+    assert cache.get(scene, "random", 16, None, encoder=enc, blocking=False) is None
+    assert scene.calls == 0 and not path.exists()
+
+    other = _FakeScene(5)
+
+    def finish_and_release():
+        time.sleep(0.3)
+        feats = E.encode_frames(enc, E.resize_frames(other.frames(), 16))
+        save_file({"features": feats.contiguous()}, str(path))
+        fcntl.flock(holder, fcntl.LOCK_UN)
+
+    t = threading.Thread(target=finish_and_release)
+    t.start()
+    waited = cache.get(scene, "random", 16, None, encoder=enc)  # blocks, then reads the other's file
+    t.join()
+    holder.close()
+    assert waited.shape == (5, 256) and scene.calls == 0

@@ -18,9 +18,12 @@ Every encoder takes float images (B, 3, H, W) with values in [0, 1] and normalis
 
 from __future__ import annotations
 
+import contextlib
+import fcntl
 import hashlib
 import os
 import warnings
+from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
@@ -241,7 +244,9 @@ class FeatureCache:
     """Per-frame features of frozen encoders, one safetensors file per scene + encoder + resolution.
 
     Files are written whole (temporary name, then rename), so an interrupted run leaves either
-    a complete file or none; a file whose frame count no longer matches is recomputed.
+    a complete file or none; a file whose frame count no longer matches is recomputed. A scene
+    is encoded under an exclusive lock file, so runs started side by side on one dataset share
+    the work: one encodes a scene while the others encode other scenes or wait for it.
     """
 
     def __init__(self, root: str | os.PathLike):
@@ -250,23 +255,63 @@ class FeatureCache:
     def path(self, scene_id: str, encoder: str, size: int, weights: str | None = None) -> Path:
         return self.root / f"{scene_id}__{encoder}-{weights_fingerprint(weights)}__{size}px.safetensors"
 
-    def get(self, scene, encoder_name: str, size: int, weights: str | None, encoder: nn.Module | None = None,
-            frames: Tensor | None = None) -> Tensor:
-        """(N, D) features of every frame of ``scene`` (a SceneRecord), computed once."""
-        from safetensors.torch import load_file, save_file
+    def cached(self, scene, encoder_name: str, size: int, weights: str | None) -> Tensor | None:
+        """The cached (N, D) features of ``scene``, or None when there are none (or stale ones)."""
+        from safetensors.torch import load_file
 
         path = self.path(scene.scene_id, encoder_name, size, weights)
         if path.is_file():
             feats = load_file(str(path))["features"]
             if len(feats) == scene.num_frames:
                 return feats.float()
-        if encoder is None:
-            encoder = build_goal_encoder(encoder_name, weights)
-        if frames is None:
-            frames = resize_frames(scene.frames(), size)
-        feats = encode_frames(encoder, frames)
+        return None
+
+    @contextlib.contextmanager
+    def _lock(self, path: Path, blocking: bool):
+        """Hold ``path``'s lock file; yields False at once (not blocking) when another process holds it."""
         path.parent.mkdir(parents=True, exist_ok=True)
-        tmp = path.with_name(path.name + f".{os.getpid()}.tmp")
-        save_file({"features": feats.contiguous()}, str(tmp), metadata={"scene": scene.scene_id, "encoder": encoder_name, "size": str(size)})
-        os.replace(tmp, path)
-        return feats
+        with open(path.with_name(path.name + ".lock"), "a") as f:
+            try:
+                fcntl.flock(f, fcntl.LOCK_EX | (0 if blocking else fcntl.LOCK_NB))
+            except BlockingIOError:
+                yield False
+                return
+            try:
+                yield True
+            finally:
+                fcntl.flock(f, fcntl.LOCK_UN)
+
+    def get(self, scene, encoder_name: str, size: int, weights: str | None, encoder: nn.Module | None = None,
+            frames: Tensor | Callable[[], Tensor] | None = None, blocking: bool = True,
+            log: Callable[[str], None] | None = None) -> Tensor | None:
+        """(N, D) features of every frame of ``scene`` (a SceneRecord), computed once.
+
+        ``frames`` (resized uint8 frames, or a function giving them) and ``encoder`` are only
+        used when the features must be computed. With ``blocking=False`` it returns None
+        instead of waiting while another process encodes the same scene.
+        """
+        from safetensors.torch import save_file
+
+        feats = self.cached(scene, encoder_name, size, weights)
+        if feats is not None:
+            return feats
+        path = self.path(scene.scene_id, encoder_name, size, weights)
+        with self._lock(path, blocking) as held:
+            if not held:
+                return None
+            feats = self.cached(scene, encoder_name, size, weights)  # written while we waited
+            if feats is not None:
+                return feats
+            if encoder is None:
+                encoder = build_goal_encoder(encoder_name, weights)
+            if log is not None:
+                log(f"encoding {scene.num_frames} frames of {scene.scene_id} with {encoder_name} at {size} px (cached for later runs)")
+            if frames is None:
+                frames = resize_frames(scene.frames(), size)
+            elif callable(frames):
+                frames = frames()
+            feats = encode_frames(encoder, frames)
+            tmp = path.with_name(path.name + f".{os.getpid()}.tmp")
+            save_file({"features": feats.contiguous()}, str(tmp), metadata={"scene": scene.scene_id, "encoder": encoder_name, "size": str(size)})
+            os.replace(tmp, path)
+            return feats

@@ -119,6 +119,7 @@ class TrainingData:
         self.visual: dict[str, Tensor] = {}
         self.scenes: list[SceneData] = []
         self.frames_kept: dict[str, np.ndarray] = {}
+        self._encode_missing(scenes)
         for scene in scenes:
             semantic, confidence, kept = scene_semantic_labels(scene, t.labels, t.drop_blocked)
             if len(kept) <= t.horizon:
@@ -145,16 +146,26 @@ class TrainingData:
             raise ValueError(f"no scene in {dataset_root} is longer than train.horizon={t.horizon} frames")
         self._goal_encoder = None  # free it: features are cached
 
-    def _features(self, scene: SceneRecord, name: str, weights: str | None) -> Tensor:
+    def _features(self, scene: SceneRecord, name: str, weights: str | None, blocking: bool = True) -> Tensor | None:
         m = self.cfg.model
-        path = self.cache.path(scene.scene_id, name, m.image_size, weights)
-        encoder = None
-        if not path.is_file():
-            self.log(f"encoding {scene.num_frames} frames of {scene.scene_id} with {name} at {m.image_size} px (cached for later runs)")
+        if not self.cache.path(scene.scene_id, name, m.image_size, weights).is_file():
             if self._goal_encoder is None or self._goal_encoder.name != name:
                 self._goal_encoder = build_goal_encoder(name, weights)
-            encoder = self._goal_encoder
-        return self.cache.get(scene, name, m.image_size, weights, encoder=encoder, frames=self._scene_frames(scene) if encoder else None)
+        encoder = self._goal_encoder if self._goal_encoder is not None and self._goal_encoder.name == name else None
+        return self.cache.get(scene, name, m.image_size, weights, encoder=encoder, blocking=blocking,
+                              frames=lambda: self._scene_frames(scene), log=self.log)
+
+    def _encode_missing(self, scenes: list[SceneRecord]) -> None:
+        """Encode every scene whose features are not cached and that no other process is
+        encoding right now; the caller then waits for the rest (runs side by side share the work)."""
+        m = self.cfg.model
+        encoders = {(m.goal_encoder, m.goal_weights)}
+        if m.visual_mode == "frozen":
+            encoders.add((m.visual_encoder, m.visual_weights))
+        for scene in scenes:
+            for name, weights in sorted(encoders, key=str):
+                if not self.cache.path(scene.scene_id, name, m.image_size, weights).is_file():
+                    self._features(scene, name, weights, blocking=False)
 
     def _scene_frames(self, scene: SceneRecord) -> Tensor:
         """Resized uint8 frames (N, 3, S, S), a few scenes kept in memory."""
