@@ -44,17 +44,19 @@ def main() -> None:
         for _ in range(args.batches):
             b = sampler.sample(args.batch_size, augment=False)
             memory = model.encode_context(model.embed_frames(b["ctx_inputs"]), b["ctx_actions"], b["ctx_mask"])
-            out = model.unroll(memory.select(b["group"]), model.embed_frames(b["obs_inputs"]), b["goal"])
+            valid = b["valid"]  # real (not padded) steps of shorter samples
+            out = model.unroll(memory.select(b["group"]), model.embed_frames(b["obs_inputs"]), b["goal"], valid=valid)
             logits, q = out["logits"], out["q"]
             allowed = allowed_actions(logits.reshape(-1, logits.shape[-1]), cfg.train.bcq_beta).reshape(logits.shape)
-            true = (b["actions"] // 3).numpy().ravel()  # semantic class -> primitive action
-            by_head = (logits.argmax(-1) // 3).numpy().ravel()
-            by_rule = (q.masked_fill(~allowed, float("-inf")).argmax(-1) // 3).numpy().ravel()
+            keep = valid.numpy().ravel()
+            true = (b["actions"] // 3).numpy().ravel()[keep]  # semantic class -> primitive action
+            by_head = (logits.argmax(-1) // 3).numpy().ravel()[keep]
+            by_rule = (q.masked_fill(~allowed, float("-inf")).argmax(-1) // 3).numpy().ravel()[keep]
             np.add.at(head, (true, by_head), 1)
             np.add.at(rule, (true, by_rule), 1)
             p_stop = out["termination"].softmax(-1)[..., 1]
             stop_goal.append(p_stop[:, -1].numpy())
-            stop_other.append(p_stop[:, :-1].numpy().ravel())
+            stop_other.append(p_stop[:, :-1][valid[:, :-1]].numpy())
     names = [ACTION_NAMES[a] for a in range(3)]
     print(f"# Offline action accuracy: {args.run_dir} on {args.split} ({head.sum()} steps)\n")
     for title, m in (("policy head argmax", head), ("inference rule (A^beta, argmax Q)", rule)):

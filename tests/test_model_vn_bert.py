@@ -64,6 +64,21 @@ def test_shapes_of_encode_step_and_unroll():
     assert not torch.allclose(roll["logits"][:, 1], roll2["logits"][:, 1])
 
 
+def test_front_padded_steps_leave_the_state_at_h0():
+    cfg = tiny_cfg()
+    model = VNBert(cfg).eval()
+    ctx_feat, ctx_act, obs, goal = make_inputs(cfg)
+    mem = model.encode_context(model.embed_frames(ctx_feat), ctx_act).select(torch.tensor([0, 1, 1]))
+    obs_e = model.embed_frames(obs)  # (3, 5, D)
+    valid = torch.tensor([[True] * 5, [False, False, True, True, True], [False] * 4 + [True]])
+    padded = model.unroll(mem, obs_e, goal, valid=valid)
+    for b in range(3):
+        n = int(valid[b].sum())  # the same sample, unpadded, from h_0
+        short = model.unroll(mem.select(torch.tensor([b])), obs_e[b:b + 1, 5 - n:], goal[b:b + 1])
+        for key in ("logits", "q", "termination", "states"):
+            torch.testing.assert_close(padded[key][b, 5 - n:], short[key][0])
+
+
 def test_padding_mask_hides_padded_tokens():
     cfg = tiny_cfg()
     model = VNBert(cfg).eval()

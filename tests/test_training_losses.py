@@ -88,3 +88,20 @@ def test_sample_frame_pairs_are_ordered_and_in_range():
     assert (pos[:, 1] < n[rows]).all() and (pos >= 0).all()
     # with 2 frames the only pair is (0, 1)
     assert (pos[rows == 0] == torch.tensor([0, 1])).all()
+
+
+def test_masked_losses_ignore_the_padded_steps():
+    torch.manual_seed(0)
+    logits, q, term = torch.randn(2, 4, 9), torch.randn(2, 4, 9), torch.randn(2, 4, 2)
+    actions, done = torch.randint(0, 9, (2, 4)), torch.zeros(2, 4)
+    done[:, -1] = 1
+    target = torch.randn(2, 4)
+    valid = torch.tensor([[True] * 4, [False, False, True, True]])
+    real = valid.reshape(-1)
+    flat = lambda x: x.reshape(8, *x.shape[2:])[real][None]  # noqa: E731 - only the real steps, as one row
+    m = valid.float()
+    assert L.action_loss(logits, actions, m).item() == pytest.approx(L.action_loss(flat(logits), flat(actions)).item())
+    assert L.termination_loss(term, done, m).item() == pytest.approx(L.termination_loss(flat(term), flat(done)).item())
+    assert L.bcq_loss(q, actions, target, m).item() == pytest.approx(L.bcq_loss(flat(q), flat(actions), flat(target)).item())
+    assert L.logit_regularisation(logits, 1.0, m).item() == pytest.approx(L.logit_regularisation(flat(logits), 1.0).item())
+    assert L.masked_mean(torch.arange(4.0), None).item() == 1.5

@@ -85,6 +85,21 @@ def test_samples_are_hindsight_windows(tiny_root):
         assert found
 
 
+def test_samples_of_random_length_are_front_padded(tiny_root):
+    fixed = Sampler(TrainingData(make_config("cpu", tiny()), tiny_root, log=lambda m: None), make_config("cpu", tiny()), seed=0)
+    assert fixed.sample()["valid"].all()
+    cfg = make_config("cpu", tiny("train.horizon_min=2"))
+    batch = Sampler(TrainingData(cfg, tiny_root, log=lambda m: None), cfg, seed=0).sample(64)
+    valid, T = batch["valid"], 8
+    lengths = valid.sum(1)
+    assert lengths.min() >= 2 and lengths.max() <= T and len(set(lengths.tolist())) > 3
+    # the real steps are the last ones: padding only at the front, and the goal is reached on the last step
+    assert torch.equal(valid, torch.arange(T).expand(64, T) >= (T - lengths)[:, None])
+    assert batch["done"][:, -1].eq(1).all()
+    with pytest.raises(ValueError, match="horizon_min"):
+        make_config("cpu", tiny("train.horizon_min=9"))
+
+
 def test_short_run_learns_and_writes_its_artifacts(tiny_root, tmp_path):
     run = tmp_path / "run"
     result = train("cpu", tiny_root, run, tiny("train.steps=80 train.lr=1e-3 train.checkpoint_every=40"))
@@ -158,6 +173,7 @@ def test_loading_weights_into_another_config_is_refused(tiny_root, tmp_path):
         ("train.labels=dis train.confidence_weighting=true", None),
         ("model.context_positional=true model.context_select=dedup", None),
         ("model.visual_mode=finetune model.image_size=32", None),
+        ("train.horizon_min=1", None),
     ],
 )
 def test_ablation_switches_train(tiny_root, tmp_path, extra, absent):

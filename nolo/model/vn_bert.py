@@ -466,16 +466,18 @@ class VNBert(nn.Module):
         new_state = self.state_proj(torch.cat([pooled, self.fusion_ln(ctx_att * cand_att)], -1))
         return StepOutput(logits, new_state, self.q_head(new_state), self.termination_head(new_state))
 
-    def unroll(self, memory: ContextMemory, obs_visual: Tensor, goal: Tensor) -> dict[str, Tensor]:
+    def unroll(self, memory: ContextMemory, obs_visual: Tensor, goal: Tensor, valid: Tensor | None = None) -> dict[str, Tensor]:
         """Run ``step`` over obs_visual (B, T, visual_dim) from h_0; full backprop through time.
 
+        ``valid`` (B, T) bool marks the real steps of front-padded (shorter) samples: through
+        the padding the state stays h_0, so each sample starts from h_0 on its first real step.
         Returns logits / q / termination (B, T, .) and states (B, T, H) = h_1..h_T.
         """
         state = memory.h0
         outs: list[StepOutput] = []
         for t in range(obs_visual.shape[1]):
             out = self.step(memory, state, obs_visual[:, t], goal)
-            state = out.state
+            state = out.state if valid is None else torch.where(valid[:, t, None], out.state, state)
             outs.append(out)
         return {
             "logits": torch.stack([o.logits for o in outs], 1),

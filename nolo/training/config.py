@@ -25,6 +25,12 @@ class TrainConfig:
     context is encoded once (authors: one scene at a time)."""
     horizon: int = 30
     """Steps per sample: observations are the ``horizon`` frames before the goal frame."""
+    horizon_min: int | None = None
+    """Shortest sample: each sample's length is drawn uniformly from [horizon_min, horizon]
+    (front-padded to ``horizon`` and masked). None: every sample is ``horizon`` steps, as the
+    authors train. With one fixed length the goal step is always the same step after h_0, so
+    the termination head can learn to count steps instead of recognising the goal (measured:
+    after 5000 cpu-preset updates the policy stops 28-37 steps into almost every episode)."""
     labels: str = "dis"
     """Label source read through SceneRecord.labels: a pseudo-label name ("dis", "matching", ...)
     or "ground_truth" for the oracle-action upper bound."""
@@ -121,6 +127,8 @@ class TrainConfig:
                      "eval_every", "eval_batches"):
             if getattr(self, name) < 1:
                 raise ValueError(f"train.{name} must be >= 1, got {getattr(self, name)}")
+        if self.horizon_min is not None and not 1 <= self.horizon_min <= self.horizon:
+            raise ValueError(f"train.horizon_min must be in [1, train.horizon={self.horizon}], got {self.horizon_min}")
         if self.batch_size % self.scenes_per_batch:
             raise ValueError(f"train.batch_size ({self.batch_size}) must be a multiple of train.scenes_per_batch ({self.scenes_per_batch})")
         if not 0 <= self.token_drop < 1:

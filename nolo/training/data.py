@@ -207,7 +207,7 @@ class Sampler:
         per = [B // G + (1 if g < B % G else 0) for g in range(G)]
         L = min(m.context_length, max(len(self.data.scenes[s].candidates) for s in scene_ids))
         ctx_inputs, ctx_actions, ctx_mask, ctx_len = [], [], [], []
-        obs, goal, actions, conf, group = [], [], [], [], []
+        obs, goal, actions, conf, group, valid = [], [], [], [], [], []
         for g, s in enumerate(scene_ids):
             sd = self.data.scenes[s]
             vis = self.data.visual_inputs(sd.scene_id)
@@ -231,8 +231,13 @@ class Sampler:
             ctx_mask.append(mask)
             ctx_len.append(n)
             goals = self.rng.integers(t.horizon, sd.num_frames, size=per[g])
-            for gi in goals:
+            if t.horizon_min is not None and t.horizon_min < t.horizon:
+                lengths = self.rng.integers(t.horizon_min, t.horizon + 1, size=per[g])
+            else:
+                lengths = np.full(per[g], t.horizon)
+            for gi, length in zip(goals, lengths, strict=True):
                 steps = np.arange(gi - t.horizon, gi)
+                valid.append(steps >= gi - length)  # a shorter sample is front-padded
                 obs.append(vis[torch.from_numpy(steps)])
                 goal.append(sd.goal[gi])
                 actions.append(sd.semantic[steps])
@@ -252,4 +257,5 @@ class Sampler:
             "confidence": torch.from_numpy(np.stack(conf)),
             "reward": done.clone(),
             "done": done,
+            "valid": torch.from_numpy(np.stack(valid)),
         }

@@ -12,21 +12,28 @@ import torch.nn.functional as F
 from torch import Tensor
 
 
+def masked_mean(x: Tensor, mask: Tensor | None) -> Tensor:
+    """Mean of x over the entries where mask (same shape, bool or float weights) is set; all of them if None."""
+    if mask is None:
+        return x.mean()
+    m = mask.reshape(x.shape).to(x.dtype)
+    return (x * m).sum() / m.sum().clamp_min(1e-8)
+
+
 def action_loss(logits: Tensor, actions: Tensor, weight: Tensor | None = None) -> Tensor:
     """Eq. (2), L_a = -E log pi(a_t | g, o_t, T): cross-entropy over semantic actions.
 
     logits (..., A), actions (...) int64; optional per-step weight (...) (e.g. label confidence).
     """
     ce = F.cross_entropy(logits.reshape(-1, logits.shape[-1]), actions.reshape(-1), reduction="none")
-    if weight is None:
-        return ce.mean()
-    w = weight.reshape(-1).to(ce.dtype)
-    return (ce * w).sum() / w.sum().clamp_min(1e-8)
+    return masked_mean(ce, weight)
 
 
-def termination_loss(term_logits: Tensor, done: Tensor) -> Tensor:
-    """Eq. (2), L_d = -E log delta(d_t | g, o_t, T) with d_t = 1 at the goal step: 2-way cross-entropy."""
-    return F.cross_entropy(term_logits.reshape(-1, 2), done.reshape(-1).long())
+def termination_loss(term_logits: Tensor, done: Tensor, mask: Tensor | None = None) -> Tensor:
+    """Eq. (2), L_d = -E log delta(d_t | g, o_t, T) with d_t = 1 at the goal step: 2-way cross-entropy
+    (over the real steps given by ``mask``)."""
+    ce = F.cross_entropy(term_logits.reshape(-1, 2), done.reshape(-1).long(), reduction="none")
+    return masked_mean(ce, mask)
 
 
 def allowed_mask(logits: Tensor, beta: float) -> Tensor:
@@ -56,19 +63,19 @@ def bcq_target(
         return reward + gamma * (1.0 - done.float()) * bootstrap
 
 
-def bcq_loss(q: Tensor, actions: Tensor, target: Tensor) -> Tensor:
-    """Eq. (3), L_q: Huber (smooth L1) TD error between Q(s_t, a_t) and y_t.
+def bcq_loss(q: Tensor, actions: Tensor, target: Tensor, mask: Tensor | None = None) -> Tensor:
+    """Eq. (3), L_q: Huber (smooth L1) TD error between Q(s_t, a_t) and y_t (over the real steps).
 
     The paper writes a squared error; the authors and discrete BCQ use Huber, which bounds the
     gradient of the early, badly scaled targets.
     """
     q_taken = q.gather(-1, actions.unsqueeze(-1)).squeeze(-1)
-    return F.smooth_l1_loss(q_taken, target.detach())
+    return masked_mean(F.smooth_l1_loss(q_taken, target.detach(), reduction="none"), mask)
 
 
-def logit_regularisation(logits: Tensor, weight: float = 0.01) -> Tensor:
+def logit_regularisation(logits: Tensor, weight: float = 0.01, mask: Tensor | None = None) -> Tensor:
     """Discrete BCQ's penalty 0.01 * mean(logits^2): keeps the imitation logits (hence A^beta) from saturating."""
-    return weight * logits.pow(2).mean()
+    return weight * masked_mean(logits.pow(2).mean(-1), mask)
 
 
 def temporal_coherence_loss(u_later: Tensor, u_earlier: Tensor) -> Tensor:

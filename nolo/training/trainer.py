@@ -86,15 +86,19 @@ def compute_losses(model: VNBert, batch: dict[str, Tensor], cfg: Config, augment
     ctx_e = model.embed_frames(ctx_in)  # (G, L, Dv) e^s of the context frames
     memory = model.encode_context(ctx_e, batch["ctx_actions"], batch["ctx_mask"]).select(batch["group"])
     obs_e = model.embed_frames(batch["obs_inputs"])  # (B, T, Dv)
-    out = model.unroll(memory, obs_e, batch["goal"])
+    valid = batch.get("valid")  # (B, T) real steps; samples shorter than the horizon are front-padded
+    out = model.unroll(memory, obs_e, batch["goal"], valid=valid)
     logits, q, term = out["logits"].float(), out["q"].float(), out["termination"].float()
     actions, done, reward = batch["actions"], batch["done"], batch["reward"]
+    step_weight = None if valid is None else valid.float()
 
     parts: dict[str, Tensor] = {}
     weight = batch["confidence"] if t.confidence_weighting else None
+    if step_weight is not None:
+        weight = step_weight if weight is None else weight * step_weight
     parts["action"] = L.action_loss(logits, actions, weight)
-    parts["termination"] = L.termination_loss(term, done)
-    parts["logit_reg"] = L.logit_regularisation(logits, 1.0)
+    parts["termination"] = L.termination_loss(term, done, step_weight)
+    parts["logit_reg"] = L.logit_regularisation(logits, 1.0, step_weight)
     if not t.bc_only:
         with torch.no_grad():
             q_target = model.q_target(out["states"]).float()
@@ -102,7 +106,7 @@ def compute_losses(model: VNBert, batch: dict[str, Tensor], cfg: Config, augment
         # bootstrap term is multiplied by zero: pad it with zeros.
         nxt = lambda x: torch.cat([x[:, 1:], torch.zeros_like(x[:, :1])], 1)  # noqa: E731
         y = L.bcq_target(reward, done, nxt(logits.detach()), nxt(q.detach()), nxt(q_target), t.gamma, t.bcq_beta)
-        parts["q"] = L.bcq_loss(q, actions, y)
+        parts["q"] = L.bcq_loss(q, actions, y, step_weight)
     if t.temporal and t.temporal_weight > 0:
         rows, pos = L.sample_frame_pairs(batch["ctx_len"], t.temporal_pairs)
         u = model.utility_head(ctx_e).float()  # (G, L)
@@ -112,10 +116,10 @@ def compute_losses(model: VNBert, batch: dict[str, Tensor], cfg: Config, augment
     total = sum(weights[k] * v for k, v in parts.items())
     parts["total"] = total
     with torch.no_grad():
-        parts["action_acc"] = (logits.argmax(-1) == actions).float().mean()
-        parts["termination_acc"] = (term.argmax(-1) == done.long()).float().mean()
+        parts["action_acc"] = L.masked_mean((logits.argmax(-1) == actions).float(), step_weight)
+        parts["termination_acc"] = L.masked_mean((term.argmax(-1) == done.long()).float(), step_weight)
         if "q" in parts:
-            parts["q_mean"] = q.mean()
+            parts["q_mean"] = L.masked_mean(q.mean(-1), step_weight)
     return total, parts
 
 
