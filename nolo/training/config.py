@@ -30,7 +30,8 @@ class TrainConfig:
     (front-padded to ``horizon`` and masked). None: every sample is ``horizon`` steps, as the
     authors train. With one fixed length the goal step is always the same step after h_0, so
     the termination head can learn to count steps instead of recognising the goal (measured:
-    after 5000 cpu-preset updates the policy stops 28-37 steps into almost every episode)."""
+    after 5000 cpu-preset updates the policy ends 82 of 90 episodes with a STOP, mostly 28-37
+    steps in)."""
     labels: str = "dis"
     """Label source read through SceneRecord.labels: a pseudo-label name ("dis", "matching", ...)
     or "ground_truth" for the oracle-action upper bound."""
