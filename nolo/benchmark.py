@@ -62,6 +62,9 @@ class BenchmarkConfig:
     """Training preset of every run."""
     train_overrides: str = ""
     """Extra key=value training settings for every run, e.g. "train.steps=3000"."""
+    policy_args: str = ""
+    """Extra NoloPolicy settings of every learned method at evaluation, "key=value,key=value",
+    e.g. "stop_threshold=1.0" (the termination head never ends an episode)."""
     splits: tuple[str, ...] | None = None
     """Only these test splits ("family/split", e.g. "apartments/unseen_room"); None: every
     test split of the training families."""
@@ -96,10 +99,25 @@ class BenchmarkConfig:
             raise ValueError("at least one training seed is needed")
         if self.train_jobs < 0:
             raise ValueError(f"train_jobs must be >= 0 (0: one per CPU core), got {self.train_jobs}")
+        self.policy_kwargs()  # a malformed policy_args fails here, before any training
         known = [f"{f}/{s}" for f, splits in TEST_SPLITS.items() for s in splits]
         unknown = [s for s in self.splits or () if s not in known]
         if unknown:
             raise ValueError(f"unknown test split(s) {', '.join(unknown)}; choose from {', '.join(known)}")
+
+    def policy_kwargs(self) -> dict:
+        """``policy_args`` as keyword arguments of the learned methods' policies."""
+        if not self.policy_args.strip():
+            return {}
+        from nolo.evaluation.api import parse_methods
+
+        args = ",".join(pair.strip() for pair in self.policy_args.split(","))
+        spec = parse_methods([f"x=nolo:{args}"])["x"][0]
+        spec.pop("kind")
+        bad = [k for k in spec if k in ("kind", "run_dir", "labels")]
+        if bad:
+            raise ValueError(f"policy_args cannot set {', '.join(bad)}: the benchmark sets them")
+        return spec
 
     def seeds_of(self, method: str) -> tuple[int, ...]:
         return self.seeds if method == "NOLO" or self.ablation_seeds is None else self.ablation_seeds
@@ -165,7 +183,8 @@ def run_benchmark(dataset_root: str | Path, out: str | Path, cfg: BenchmarkConfi
     train_runs(jobs, workers=cfg.train_jobs or default_train_jobs(), log=stage)
 
     def specs(family: str, method: str) -> list[dict]:
-        return [{"kind": "nolo", "run_dir": str(run_dir(out, family, method, s))} for s in cfg.seeds_of(method)]
+        return [{"kind": "nolo", "run_dir": str(run_dir(out, family, method, s)), **cfg.policy_kwargs()}
+                for s in cfg.seeds_of(method)]
 
     # 3. in-domain evaluation, then cross-domain
     results = {}
@@ -203,7 +222,8 @@ def write_markdown(out: Path, cfg: BenchmarkConfig, results: dict, seconds: floa
     from nolo.fileio import write_text
 
     lines = ["# nolo benchmark", "",
-             f"Seeds {list(cfg.seeds)} (NOLO), {list(cfg.ablation_seeds or cfg.seeds)} (the other learned methods), preset `{cfg.preset}` {cfg.train_overrides}, protocol {cfg.protocol}, "
+             f"Seeds {list(cfg.seeds)} (NOLO), {list(cfg.ablation_seeds or cfg.seeds)} (the other learned methods), preset `{cfg.preset}` {cfg.train_overrides}, "
+             f"{f'policy settings `{cfg.policy_args}`, ' if cfg.policy_args else ''}protocol {cfg.protocol}, "
              f"success {cfg.success}, budget {cfg.max_steps} steps, "
              f"{'all episodes' if cfg.max_episodes is None else f'{cfg.max_episodes} episodes per scene and protocol'}; "
              f"{seconds / 60:.1f} min wall (including the stages resumed from earlier runs).", ""]

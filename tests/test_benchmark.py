@@ -1,5 +1,6 @@
 """`nolo benchmark` end to end on two tiny collected scenes: labels, seeds, resume, tables."""
 
+import json
 import sys
 from pathlib import Path
 
@@ -34,6 +35,11 @@ def test_unknown_names_are_refused():
         BenchmarkConfig(families=("castles",)).validate()
     with pytest.raises(ValueError, match="unknown test split"):
         BenchmarkConfig(splits=("unseen_room",)).validate()  # needs the family: apartments/unseen_room
+    with pytest.raises(ValueError, match="expected key=value"):
+        BenchmarkConfig(policy_args="stop_threshold").validate()
+    with pytest.raises(ValueError, match="cannot set run_dir"):
+        BenchmarkConfig(policy_args="run_dir=elsewhere").validate()
+    assert BenchmarkConfig(policy_args="stop_threshold=1.0, beta=0.3").policy_kwargs() == {"stop_threshold": 1.0, "beta": 0.3}
 
 
 def test_benchmark_trains_every_seed_evaluates_and_resumes(sim, two_scenes, tmp_path):
@@ -41,7 +47,7 @@ def test_benchmark_trains_every_seed_evaluates_and_resumes(sim, two_scenes, tmp_
         families=("apartments",), methods=("NOLO", "NOLO(M)"), baselines=("Random",), seeds=(0, 1), ablation_seeds=(0,),
         train_overrides=TINY_OVERRIDES + " train.steps=2 train.checkpoint_every=2",
         splits=("apartments/unseen_layout",), protocol="random", max_steps=8, max_episodes=1, cross_domain=False,
-        workers=1, train_jobs=2,
+        workers=1, train_jobs=2, policy_args="stop_threshold=1.0",
     )
     out = tmp_path / "bench"
     logs = []
@@ -52,7 +58,9 @@ def test_benchmark_trains_every_seed_evaluates_and_resumes(sim, two_scenes, tmp_
     assert not run_dir(out, "apartments", "NOLO(M)", 1).exists()
     assert (two_scenes / "apartments-t01-l1" / "labels" / "matching.json").is_file()  # NOLO(M)'s labels were made
     text = Path(result["markdown"]).read_text()
-    assert "NOLO(M)" in text and "Random" in text and "comparison" in text
+    assert "NOLO(M)" in text and "Random" in text and "comparison" in text and "stop_threshold=1.0" in text
+    records = [json.loads(line) for line in (out / "results" / "apartments" / "results.jsonl").read_text().splitlines()]
+    assert {r["spec"].get("stop_threshold") for r in records if r["method"] != "Random"} == {1.0}
     # NOLO x 2 seeds + NOLO(M) x 1 seed + random, 1 episode each
     assert result["results"]["apartments"]["episodes"] == 4
     assert any("3 runs, 2 at a time" in m for m in logs)
