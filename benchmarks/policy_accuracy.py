@@ -31,15 +31,21 @@ def main() -> None:
     ap.add_argument("--batches", type=int, default=8)
     ap.add_argument("--batch-size", type=int, default=16)
     ap.add_argument("--seed", type=int, default=5)
+    ap.add_argument("--horizon", type=int, default=None,
+                    help="sample windows of this many steps instead of the run's train.horizon, and print the "
+                         "stop probability at each step: a head that fires at the trained horizon, not at the "
+                         "goal, counts steps")
     args = ap.parse_args()
     torch.set_num_threads(1)
     model, cfg = load_policy(args.run_dir)
     cfg.train.split = args.split
+    if args.horizon is not None:
+        cfg.train.horizon, cfg.train.horizon_min = args.horizon, None
     data = TrainingData(cfg, args.dataset, log=lambda m: None)
     sampler = Sampler(data, cfg, seed=args.seed)
     head = np.zeros((3, 3), int)
     rule = np.zeros((3, 3), int)
-    stop_goal, stop_other = [], []
+    stop_goal, stop_other, stop_by_step = [], [], []
     with torch.no_grad():
         for _ in range(args.batches):
             b = sampler.sample(args.batch_size, augment=False)
@@ -55,6 +61,7 @@ def main() -> None:
             np.add.at(head, (true, by_head), 1)
             np.add.at(rule, (true, by_rule), 1)
             p_stop = out["termination"].softmax(-1)[..., 1]
+            stop_by_step.append(p_stop.numpy())
             stop_goal.append(p_stop[:, -1].numpy())
             stop_other.append(p_stop[:, :-1][valid[:, :-1]].numpy())
     names = [ACTION_NAMES[a] for a in range(3)]
@@ -68,6 +75,13 @@ def main() -> None:
         print()
     print(f"stop probability: {np.concatenate(stop_goal).mean():.3f} at the goal step, "
           f"{np.concatenate(stop_other).mean():.3f} elsewhere")
+    if args.horizon is not None:
+        by_step = np.concatenate(stop_by_step).mean(0)  # (T,): the goal is reached on the last step
+        print(f"\nmean stop probability at each step of a {args.horizon}-step window (goal on the last step; "
+              f"trained horizon {load_policy(args.run_dir)[1].train.horizon}):\n")
+        print("| step | " + " | ".join(str(i + 1) for i in range(len(by_step))) + " |")
+        print("|---" * (len(by_step) + 1) + "|")
+        print("| p(stop) | " + " | ".join(f"{p:.2f}" for p in by_step) + " |")
 
 
 if __name__ == "__main__":
