@@ -39,6 +39,7 @@ def main() -> None:
     torch.set_num_threads(1)
     model, cfg = load_policy(args.run_dir)
     cfg.train.split = args.split
+    trained_horizon = cfg.train.horizon
     if args.horizon is not None:
         cfg.train.horizon, cfg.train.horizon_min = args.horizon, None
     data = TrainingData(cfg, args.dataset, log=lambda m: None)
@@ -78,7 +79,7 @@ def main() -> None:
     if args.horizon is not None:
         by_step = np.concatenate(stop_by_step).mean(0)  # (T,): the goal is reached on the last step
         print(f"\nmean stop probability at each step of a {args.horizon}-step window (goal on the last step; "
-              f"trained horizon {load_policy(args.run_dir)[1].train.horizon}):\n")
+              f"trained horizon {trained_horizon}):\n")
         print("| step | " + " | ".join(str(i + 1) for i in range(len(by_step))) + " |")
         print("|---" * (len(by_step) + 1) + "|")
         print("| p(stop) | " + " | ".join(f"{p:.2f}" for p in by_step) + " |")

@@ -24,7 +24,12 @@ import numpy as np
 
 def read_sr(path: str, method: str | None) -> dict[str, list[float]]:
     """{protocol: [SR (%) of each seed]} of one method in a results.jsonl."""
-    records = [json.loads(line) for line in Path(path).read_text().splitlines() if line.strip()]
+    if not Path(path).is_file():
+        raise SystemExit(f"results file not found: {path}")
+    try:
+        records = [json.loads(line) for line in Path(path).read_text().splitlines() if line.strip()]
+    except json.JSONDecodeError as exc:
+        raise SystemExit(f"{path} is not a results.jsonl (one JSON record per line): {exc}") from None
     methods = sorted({r["method"] for r in records})
     if method is None:
         if len(methods) != 1:

@@ -114,9 +114,18 @@ class BenchmarkConfig:
         args = ",".join(pair.strip() for pair in self.policy_args.split(","))
         spec = parse_methods([f"x=nolo:{args}"])["x"][0]
         spec.pop("kind")
-        bad = [k for k in spec if k in ("kind", "run_dir", "labels")]
+        bad = [k for k in spec if k in ("run_dir", "labels")]
         if bad:
             raise ValueError(f"policy_args cannot set {', '.join(bad)}: the benchmark sets them")
+        # an unknown name is refused now, not after hours of training when the first episode starts
+        import inspect
+
+        from nolo.serving.policy import NoloPolicy
+
+        known = set(inspect.signature(NoloPolicy).parameters) - {"run_dir"}
+        unknown = sorted(set(spec) - known)
+        if unknown:
+            raise ValueError(f"unknown policy_args {', '.join(unknown)}; NoloPolicy takes {', '.join(sorted(known))}")
         return spec
 
     def seeds_of(self, method: str) -> tuple[int, ...]:

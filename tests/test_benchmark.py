@@ -39,6 +39,8 @@ def test_unknown_names_are_refused():
         BenchmarkConfig(policy_args="stop_threshold").validate()
     with pytest.raises(ValueError, match="cannot set run_dir"):
         BenchmarkConfig(policy_args="run_dir=elsewhere").validate()
+    with pytest.raises(ValueError, match="unknown policy_args stop_treshold"):
+        BenchmarkConfig(policy_args="stop_treshold=1.0").validate()
     assert BenchmarkConfig(policy_args="stop_threshold=1.0, beta=0.3").policy_kwargs() == {"stop_threshold": 1.0, "beta": 0.3}
 
 

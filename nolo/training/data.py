@@ -148,10 +148,11 @@ class TrainingData:
 
     def _features(self, scene: SceneRecord, name: str, weights: str | None, blocking: bool = True) -> Tensor | None:
         m = self.cfg.model
+        encoder = None  # built (and kept for the next scenes) only when this scene must be encoded
         if not self.cache.path(scene.scene_id, name, m.image_size, weights).is_file():
             if self._goal_encoder is None or self._goal_encoder.name != name:
                 self._goal_encoder = build_goal_encoder(name, weights)
-        encoder = self._goal_encoder if self._goal_encoder is not None and self._goal_encoder.name == name else None
+            encoder = self._goal_encoder
         return self.cache.get(scene, name, m.image_size, weights, encoder=encoder, blocking=blocking,
                               frames=lambda: self._scene_frames(scene), log=self.log)
 
