@@ -189,3 +189,67 @@ def test_a_pretrained_visual_encoder_keeps_its_weights():
         torch.testing.assert_close(v, before[k])
     feats = model.embed_frames(torch.rand(2, 3, 3, 16, 16))
     assert feats.shape == (2, 3, 16)
+
+
+# ---- retrieval cue (model.context_cue)
+
+
+def test_context_cue_config_needs_the_context_and_one_feature_space():
+    with pytest.raises(ValueError, match="use_context"):
+        tiny_cfg(context_cue=True, use_context=False)
+    with pytest.raises(ValueError, match="same goal_encoder"):
+        tiny_cfg(context_cue=True, goal_encoder="efficientnet_lite0")
+    with pytest.raises(ValueError, match="frozen"):
+        tiny_cfg(context_cue=True, visual_mode="finetune")
+
+
+def test_context_cue_reads_the_video_at_the_matched_frames():
+    cfg = tiny_cfg(context_cue=True)
+    model = VNBert(cfg).eval()
+    ctx_feat, _, _, _ = make_inputs(cfg, G=1, L=12)
+    acts = torch.tensor([[0, 1, 2, 3, 4, 5, 6, 7, 8, 0, 1, NO_ACTION]])
+    with torch.no_grad():
+        model.cue_log_temperature.fill_(-10.0)  # a hard match
+        mem = model.encode_context(model.embed_frames(ctx_feat), acts)
+        obs, goal = model.embed_frames(ctx_feat[:, 3]), ctx_feat[:, 6]  # observation = frame 3, goal = frame 6
+        state_cue, candidate_cue = model.retrieval_cue(mem, obs, goal)
+    here, path = state_cue[0, :10], state_cue[0, 10:20]
+    ahead, best_obs, best_goal = state_cue[0, 20:].tolist()
+    torch.testing.assert_close(here, torch.nn.functional.one_hot(torch.tensor(3), 10).float())
+    # the video's actions from the observation's frame up to the goal's: frames 3, 4, 5
+    expected = torch.zeros(10)
+    expected[[3, 4, 5]] = 1 / 3
+    torch.testing.assert_close(path, expected, atol=1e-4, rtol=0)
+    assert ahead == pytest.approx(3 / 11, abs=1e-4) and best_obs == pytest.approx(1.0) and best_goal == pytest.approx(1.0)
+    torch.testing.assert_close(candidate_cue[0], torch.stack([here[:9], path[:9]], -1))
+    with torch.no_grad():  # goal earlier in the video than the observation: behind, and no path
+        state_cue, _ = model.retrieval_cue(mem, model.embed_frames(ctx_feat[:, 8]), ctx_feat[:, 2])
+    assert state_cue[0, 20] == pytest.approx(-6 / 11, abs=1e-4) and state_cue[0, 10:20].abs().sum() < 1e-3
+
+
+def test_context_cue_ignores_masked_frames_and_survives_select():
+    cfg = tiny_cfg(context_cue=True)
+    model = VNBert(cfg).eval()
+    ctx_feat, ctx_act, _, _ = make_inputs(cfg, G=1, L=12)
+    mask = torch.ones(1, 12, dtype=torch.bool)
+    mask[0, 3] = False
+    with torch.no_grad():
+        model.cue_log_temperature.fill_(-10.0)
+        mem = model.encode_context(model.embed_frames(ctx_feat), ctx_act, mask).select(torch.tensor([0, 0]))
+        state_cue, _ = model.retrieval_cue(mem, model.embed_frames(ctx_feat[[0, 0], 3]), ctx_feat[[0, 0], 6])
+    assert mem.cue_keys.shape[0] == 2 and mem.cue_position.shape == (2, 12)
+    assert state_cue[:, 21].max() < 0.999  # the masked copy of the observation is not found
+    assert mem.cue_position[0, -1] == pytest.approx(1.0)
+
+
+def test_gradients_reach_every_part_with_the_context_cue():
+    cfg = tiny_cfg(context_cue=True)
+    model = VNBert(cfg).train()
+    ctx_feat, ctx_act, obs, goal = make_inputs(cfg)
+    e = model.embed_frames(ctx_feat)
+    mem = model.encode_context(e, ctx_act).select(torch.tensor([0, 1, 1]))
+    out = model.unroll(mem, model.embed_frames(obs), goal)
+    loss = out["logits"].square().mean() + out["q"].mean() + out["termination"].mean() + model.utility_head(e).mean()
+    loss.backward()
+    no_grad = [n for n, p in model.named_parameters() if p.requires_grad and (p.grad is None or p.grad.abs().sum() == 0)]
+    assert no_grad == []

@@ -35,6 +35,8 @@ Differences from the authors' network, on purpose:
 - The context can be shortened (``context_length`` / ``context_select``) so it trains on a CPU.
 - The temporal utility head is an MLP with spectral norm, as in the authors' code (the paper
   mentions 1-D self-attention too).
+- An optional retrieval cue (``context_cue``, off by default): each step is told what the video
+  did at the frames most like the observation and the goal (``retrieval_cue``).
 """
 
 from __future__ import annotations
@@ -58,6 +60,9 @@ ACTION_VOCAB = NUM_SEMANTIC_ACTIONS + 1
 
 CONTEXT_SELECT = ("all", "uniform", "dedup")
 VISUAL_MODES = ("frozen", "finetune")
+# retrieval cue (model.context_cue): action at the observation's match, actions on the way to the
+# goal's match (ACTION_VOCAB each), goal ahead/behind, best observation and goal similarity
+CUE_DIM = 2 * ACTION_VOCAB + 3
 
 
 @dataclass
@@ -93,6 +98,13 @@ class VNBertConfig:
     """False gives the NOLO-C ablation: no context video, a single learned null memory token instead."""
     context_positional: bool = False
     """Add a learned positional embedding over context tokens (authors: none; the context is a set)."""
+    context_cue: bool = False
+    """Give every step a retrieval cue from the context (not in the paper; off by default). The
+    observation and the goal are matched to the context frames by the cosine similarity of their
+    embeddings e^s; the step is told the pseudo action the video took at the frame most like the
+    observation, the actions the video took from there to the frame most like the goal, whether
+    the goal comes later in the video, and how good both matches are. Needs the context
+    (``use_context``) and goal features from the frame encoder (frozen mode, same encoder)."""
     context_length: int = 900
     """Context tokens kept per video (also the size of the positional table). Videos that are
     shorter are padded and masked."""
@@ -179,6 +191,15 @@ class VNBertConfig:
             raise ValueError(f"model.n_sa_layers must be >= 0, got {self.n_sa_layers}")
         if not 0.0 <= self.dropout < 1.0 or not 0.0 <= self.q_dropout < 1.0:
             raise ValueError("model.dropout and model.q_dropout must be in [0, 1)")
+        if self.context_cue and not self.use_context:
+            raise ValueError("model.context_cue needs the context video (model.use_context=true)")
+        if self.context_cue and (
+            self.visual_mode != "frozen" or (self.goal_encoder, self.goal_weights) != (self.visual_encoder, self.visual_weights)
+        ):
+            raise ValueError(
+                "model.context_cue compares goal and frame features, so it needs visual_mode 'frozen' "
+                "and the same goal_encoder / goal_weights as visual_encoder / visual_weights"
+            )
         self.utility_hidden = tuple(int(x) for x in self.utility_hidden)
 
     def to_dict(self) -> dict[str, Any]:
@@ -322,11 +343,25 @@ class ContextMemory:
     mask: Tensor  # (G, L) bool, True = real token
     h0: Tensor  # (G, H) initial recurrent state
     kv: list[tuple[Tensor, Tensor]] = field(default_factory=list)  # per CA layer: (G, heads, L, hd) x 2
+    # retrieval cue inputs (model.context_cue only)
+    cue_keys: Tensor | None = None  # (G, L, visual_dim) unit-norm e^s of the context frames
+    cue_actions: Tensor | None = None  # (G, L, ACTION_VOCAB) one-hot pseudo action of each frame
+    cue_position: Tensor | None = None  # (G, L) place of each frame in the video, 0 (first) .. 1 (last)
 
     def select(self, index: Tensor) -> ContextMemory:
         """Rows ``index`` (B,), e.g. to share one encoded video among several samples."""
+
+        def rows(x: Tensor | None) -> Tensor | None:
+            return None if x is None else x[index]
+
         return ContextMemory(
-            self.tokens[index], self.mask[index], self.h0[index], [(k[index], v[index]) for k, v in self.kv]
+            self.tokens[index],
+            self.mask[index],
+            self.h0[index],
+            [(k[index], v[index]) for k, v in self.kv],
+            rows(self.cue_keys),
+            rows(self.cue_actions),
+            rows(self.cue_position),
         )
 
 
@@ -376,6 +411,11 @@ class VNBert(nn.Module):
         # Polyak-averaged copy of the Q head, the BCQ target network (authors: only the Q head).
         self.q_target = copy.deepcopy(self.q_head).requires_grad_(False)
         self.termination_head = nn.Linear(H, 2)
+        if cfg.context_cue:
+            # softmax temperature of the frame matching, learned (log-parametrised, starts at 0.05)
+            self.cue_log_temperature = nn.Parameter(torch.tensor(math.log(0.05)))
+            self.cue_to_state = nn.Linear(CUE_DIM, H)
+            self.cue_to_candidate = nn.Linear(2, H)
         self.utility_head = UtilityHead(cfg.visual_dim, cfg.utility_hidden)
         self.register_buffer("candidate_ids", torch.arange(cfg.num_actions), persistent=False)
         for name, child in self.named_children():
@@ -443,7 +483,37 @@ class VNBert(nn.Module):
         x = self.sa_ln(x)
         ctx, h0 = x[:, :-1], x[:, -1]
         kv = [layer.cross.keys_values(ctx) for layer in self.ca_layers]
-        return ContextMemory(ctx, ctx_mask, h0, kv)
+        memory = ContextMemory(ctx, ctx_mask, h0, kv)
+        if self.cfg.context_cue:
+            memory.cue_keys = F.normalize(ctx_visual, dim=-1)
+            memory.cue_actions = F.one_hot(ctx_actions, ACTION_VOCAB).to(ctx_visual.dtype)
+            rank = (ctx_mask.cumsum(1) - 1).clamp_min(0).to(ctx_visual.dtype)  # kept frames stay in video order
+            memory.cue_position = rank / (ctx_mask.sum(1, keepdim=True) - 1).clamp_min(1)
+        return memory
+
+    # ---- the retrieval cue (model.context_cue; not in the paper)
+    def retrieval_cue(self, memory: ContextMemory, obs_visual: Tensor, goal: Tensor) -> tuple[Tensor, Tensor]:
+        """Soft-match the observation e^s_t and the goal (raw goal features, same encoder) to the
+        context frames. Returns the state cue (B, CUE_DIM) and the per-candidate cue (B, A, 2)."""
+        temperature = self.cue_log_temperature.exp()
+        invalid = ~memory.mask
+
+        def match(e: Tensor) -> tuple[Tensor, Tensor]:
+            sim = torch.einsum("bd,bld->bl", F.normalize(e, dim=-1), memory.cue_keys)
+            p = (sim / temperature).masked_fill(invalid, float("-inf")).softmax(-1)
+            return p, sim.masked_fill(invalid, -1.0).amax(-1)
+
+        p_obs, best_obs = match(obs_visual)
+        p_goal, best_goal = match(self.adapter(goal))
+        # the pseudo action the video took at the frame most like the observation
+        here = torch.einsum("bl,blk->bk", p_obs, memory.cue_actions)
+        # frames between the two matches: P(obs index <= i) * P(goal index > i)
+        between = p_obs.cumsum(-1) * (1.0 - p_goal.cumsum(-1))
+        path = torch.einsum("bl,blk->bk", between, memory.cue_actions) / between.sum(-1, keepdim=True).clamp_min(1e-6)
+        ahead = ((p_goal - p_obs) * memory.cue_position).sum(-1)  # > 0: the goal comes later in the video
+        state_cue = torch.cat([here, path, ahead[:, None], best_obs[:, None], best_goal[:, None]], -1)
+        A = self.cfg.num_actions
+        return state_cue, torch.stack([here[:, :A], path[:, :A]], -1)
 
     # ---- eq. (1), one recurrent step
     def step(self, memory: ContextMemory, state: Tensor, obs_visual: Tensor, goal: Tensor) -> StepOutput:
@@ -451,9 +521,14 @@ class VNBert(nn.Module):
         B = state.shape[0]
         A = self.cfg.num_actions
         act = self.action_embed(self.candidate_ids).unsqueeze(0).expand(B, A, -1)
-        goal = self.goal_norm(goal)
+        goal_raw, goal = goal, self.goal_norm(goal)
         cand_in = torch.cat([goal.unsqueeze(1).expand(B, A, -1), obs_visual.unsqueeze(1).expand(B, A, -1), act], -1)
-        x = torch.cat([state.unsqueeze(1), self.candidate_proj(cand_in)], 1)
+        state_token, candidates = state.unsqueeze(1), self.candidate_proj(cand_in)
+        if self.cfg.context_cue:
+            state_cue, candidate_cue = self.retrieval_cue(memory, obs_visual, goal_raw)
+            state_token = state_token + self.cue_to_state(state_cue).unsqueeze(1)
+            candidates = candidates + self.cue_to_candidate(candidate_cue)
+        x = torch.cat([state_token, candidates], 1)
         n = len(self.ca_layers)
         for i, layer in enumerate(self.ca_layers):
             x, ctx_scores, self_scores = layer(x, memory.kv[i], memory.mask, need_scores=i == n - 1)
