@@ -214,3 +214,16 @@ def test_bc_runs_rank_allowed_actions_by_the_policy(run, tmp_path):
     policy.act(frames[0])
     logits = seen[-1].logits[0]
     assert policy.last_semantic == int(logits.argmax()) or policy.last_semantic is None
+
+
+def test_a_run_with_the_retrieval_cue_trains_saves_and_acts(run, tmp_path):
+    root, _ = run
+    cue = tmp_path / "cue"
+    train("cpu", root, cue, TINY_OVERRIDES + " train.labels=ground_truth train.steps=2 model.context_cue=true")
+    policy = NoloPolicy(cue)
+    assert policy.model.cfg.context_cue
+    sc = Dataset(root).scenes()[0]
+    frames = sc.frames()
+    policy.reset(frames, frames[-1], context_actions=sc.actions)
+    assert policy.memory.cue_keys is not None
+    assert policy.act(frames[0]) in {int(a) for a in Action}
