@@ -1,6 +1,7 @@
 """Offline action accuracy of a trained policy on hindsight samples of any split.
 
     .venv/bin/python benchmarks/policy_accuracy.py RUN_DIR DATASET [--split unseen_room] [--batches 8]
+        [--hide-observed W]
 
 Samples are built exactly as in training (goal = a frame of the video, observations = the
 `horizon` frames before it, teacher-forced), from the split's own videos and pseudo labels.
@@ -8,6 +9,11 @@ Prints the confusion of the primitive action (forward / left / right) chosen by 
 head's argmax and by the inference rule (A^beta, then argmax Q), and the mean stop
 probability at the goal step and elsewhere. It tells what the policy can recognise,
 separately from how it fares in closed loop.
+
+In these samples the observations are frames of the context video itself, which a policy
+never gets in closed loop. ``--hide-observed W`` masks out of each sample's context the frames
+of its observation window and the W frames before it (the goal frame stays), so a policy that
+only copies the video's action at an exact match loses that help.
 """
 
 from __future__ import annotations
@@ -35,7 +41,11 @@ def main() -> None:
                     help="sample windows of this many steps instead of the run's train.horizon, and print the "
                          "stop probability at each step: a head that fires at the trained horizon, not at the "
                          "goal, counts steps")
+    ap.add_argument("--hide-observed", type=int, default=None, metavar="W",
+                    help="mask the observation window's frames and the W before them out of each sample's context")
     args = ap.parse_args()
+    if args.hide_observed is not None and args.hide_observed < 0:
+        ap.error(f"--hide-observed must be >= 0, got {args.hide_observed}")
     torch.set_num_threads(1)
     model, cfg = load_policy(args.run_dir)
     cfg.train.split = args.split
@@ -50,9 +60,16 @@ def main() -> None:
     with torch.no_grad():
         for _ in range(args.batches):
             b = sampler.sample(args.batch_size, augment=False)
-            memory = model.encode_context(model.embed_frames(b["ctx_inputs"]), b["ctx_actions"], b["ctx_mask"])
+            ctx_e = model.embed_frames(b["ctx_inputs"])
+            if args.hide_observed is None:
+                memory = model.encode_context(ctx_e, b["ctx_actions"], b["ctx_mask"]).select(b["group"])
+            else:  # one context per sample, without the frames it observes
+                g, frame = b["group"], b["ctx_index"][b["group"]]
+                first = (b["goal_index"] - cfg.train.horizon - args.hide_observed)[:, None]
+                mask = b["ctx_mask"][g] & ~((frame >= first) & (frame < b["goal_index"][:, None]))
+                memory = model.encode_context(ctx_e[g], b["ctx_actions"][g], mask)
             valid = b["valid"]  # real (not padded) steps of shorter samples
-            out = model.unroll(memory.select(b["group"]), model.embed_frames(b["obs_inputs"]), b["goal"], valid=valid)
+            out = model.unroll(memory, model.embed_frames(b["obs_inputs"]), b["goal"], valid=valid)
             logits, q = out["logits"], out["q"]
             allowed = allowed_actions(logits.reshape(-1, logits.shape[-1]), cfg.train.bcq_beta).reshape(logits.shape)
             keep = valid.numpy().ravel()
@@ -66,7 +83,8 @@ def main() -> None:
             stop_goal.append(p_stop[:, -1].numpy())
             stop_other.append(p_stop[:, :-1][valid[:, :-1]].numpy())
     names = [ACTION_NAMES[a] for a in range(3)]
-    print(f"# Offline action accuracy: {args.run_dir} on {args.split} ({head.sum()} steps)\n")
+    hidden = "" if args.hide_observed is None else f", observed frames hidden from the context (W = {args.hide_observed})"
+    print(f"# Offline action accuracy: {args.run_dir} on {args.split} ({head.sum()} steps){hidden}\n")
     for title, m in (("policy head argmax", head), ("inference rule (A^beta, argmax Q)", rule)):
         print(f"**{title}**: {100 * np.trace(m) / m.sum():.1f} %\n")
         print("| true \\ chosen | " + " | ".join(names) + " | recall |")

@@ -82,6 +82,8 @@ def test_samples_are_hindsight_windows(tiny_root):
                 if torch.equal(batch["goal"][b], sd.goal[idx]) and np.array_equal(batch["actions"][b].numpy(), sem[idx - T: idx]):
                     found = torch.equal(batch["obs_inputs"][b], data.visual[scene.scene_id][idx - T: idx])
                     found &= torch.equal(batch["ctx_inputs"][g, 0], data.visual[scene.scene_id][select_context(sd.candidates, 24, None)[0]])
+                    found &= int(batch["goal_index"][b]) == idx
+                    found &= batch["ctx_index"][g].tolist() == select_context(sd.candidates, 24, None).tolist()
         assert found
 
 

@@ -207,8 +207,8 @@ class Sampler:
         scene_ids = self.rng.choice(n_scenes, size=G, replace=G > n_scenes)
         per = [B // G + (1 if g < B % G else 0) for g in range(G)]
         L = min(m.context_length, max(len(self.data.scenes[s].candidates) for s in scene_ids))
-        ctx_inputs, ctx_actions, ctx_mask, ctx_len = [], [], [], []
-        obs, goal, actions, conf, group, valid = [], [], [], [], [], []
+        ctx_inputs, ctx_actions, ctx_mask, ctx_len, ctx_index = [], [], [], [], []
+        obs, goal, actions, conf, group, valid, goal_index = [], [], [], [], [], [], []
         for g, s in enumerate(scene_ids):
             sd = self.data.scenes[s]
             vis = self.data.visual_inputs(sd.scene_id)
@@ -231,6 +231,7 @@ class Sampler:
             ctx_actions.append(np.concatenate([acts, np.full(pad, NO_ACTION)]))
             ctx_mask.append(mask)
             ctx_len.append(n)
+            ctx_index.append(np.concatenate([idx, np.full(pad, -1)]))
             goals = self.rng.integers(t.horizon, sd.num_frames, size=per[g])
             if t.horizon_min is not None and t.horizon_min < t.horizon:
                 lengths = self.rng.integers(t.horizon_min, t.horizon + 1, size=per[g])
@@ -244,6 +245,7 @@ class Sampler:
                 actions.append(sd.semantic[steps])
                 conf.append(sd.confidence[steps])
                 group.append(g)
+                goal_index.append(gi)
         done = torch.zeros(B, t.horizon)
         done[:, -1] = 1.0
         return {
@@ -251,6 +253,8 @@ class Sampler:
             "ctx_actions": torch.from_numpy(np.stack(ctx_actions)),
             "ctx_mask": torch.from_numpy(np.stack(ctx_mask)),
             "ctx_len": torch.tensor(ctx_len),
+            "ctx_index": torch.from_numpy(np.stack(ctx_index).astype(np.int64)),  # frame of each token, -1: padding
+            "goal_index": torch.tensor(goal_index),  # frame of each goal; the observations are the frames before it
             "group": torch.tensor(group),
             "obs_inputs": torch.stack(obs),
             "goal": torch.stack(goal).float(),
