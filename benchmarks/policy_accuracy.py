@@ -25,7 +25,7 @@ import torch
 
 from nolo.actions import ACTION_NAMES
 from nolo.model.vn_bert import allowed_actions
-from nolo.training.data import Sampler, TrainingData
+from nolo.training.data import Sampler, TrainingData, context_without_observed
 from nolo.training.trainer import load_policy
 
 
@@ -64,9 +64,8 @@ def main() -> None:
             if args.hide_observed is None:
                 memory = model.encode_context(ctx_e, b["ctx_actions"], b["ctx_mask"]).select(b["group"])
             else:  # one context per sample, without the frames it observes
-                g, frame = b["group"], b["ctx_index"][b["group"]]
-                first = (b["goal_index"] - cfg.train.horizon - args.hide_observed)[:, None]
-                mask = b["ctx_mask"][g] & ~((frame >= first) & (frame < b["goal_index"][:, None]))
+                g = b["group"]
+                mask = context_without_observed(b, cfg.train.horizon, args.hide_observed)
                 memory = model.encode_context(ctx_e[g], b["ctx_actions"][g], mask)
             valid = b["valid"]  # real (not padded) steps of shorter samples
             out = model.unroll(memory, model.embed_frames(b["obs_inputs"]), b["goal"], valid=valid)

@@ -14,7 +14,14 @@ from conftest_training import TINY_OVERRIDES, make_tiny_dataset  # noqa: E402
 from nolo.actions import to_semantic  # noqa: E402
 from nolo.data.dataset import Dataset  # noqa: E402
 from nolo.training import Trainer, load_policy, make_config, train  # noqa: E402
-from nolo.training.data import Sampler, TrainingData, dedup_indices, moving_frames, select_context  # noqa: E402
+from nolo.training.data import (  # noqa: E402
+    Sampler,
+    TrainingData,
+    context_without_observed,
+    dedup_indices,
+    moving_frames,
+    select_context,
+)
 
 torch.set_num_threads(1)
 
@@ -100,6 +107,22 @@ def test_samples_of_random_length_are_front_padded(tiny_root):
     assert batch["done"][:, -1].eq(1).all()
     with pytest.raises(ValueError, match="horizon_min"):
         make_config("cpu", tiny("train.horizon_min=9"))
+
+
+def test_observed_frames_can_be_hidden_from_each_samples_context(tiny_root, tmp_path):
+    cfg = make_config("cpu", tiny("train.hide_observed=2 train.steps=2 model.context_cue=true"))
+    batch = Sampler(TrainingData(cfg, tiny_root, log=lambda m: None), cfg, seed=0).sample(16)
+    mask = context_without_observed(batch, cfg.train.horizon, 2)
+    frame = batch["ctx_index"][batch["group"]]
+    goal = batch["goal_index"][:, None]
+    observed = (frame >= goal - cfg.train.horizon - 2) & (frame < goal)
+    assert mask.shape == frame.shape and observed.any()
+    assert not (mask & observed).any()  # no observed frame is left
+    assert torch.equal(mask, batch["ctx_mask"][batch["group"]] & ~observed)  # nothing else is hidden
+    with pytest.raises(ValueError, match="hide_observed"):
+        make_config("cpu", tiny("train.hide_observed=-1"))
+    result = train("cpu", tiny_root, tmp_path / "run", tiny("train.hide_observed=2 train.steps=2 model.context_cue=true"))
+    assert result["step"] == 2 and np.isfinite(result["history"][-1]["total"])
 
 
 def test_short_run_learns_and_writes_its_artifacts(tiny_root, tmp_path):

@@ -32,6 +32,12 @@ class TrainConfig:
     the termination head can learn to count steps instead of recognising the goal (measured:
     after 5000 cpu-preset updates the policy ends 82 of 90 episodes with a STOP, mostly 28-37
     steps in)."""
+    hide_observed: int | None = None
+    """Mask each sample's own observation frames, and this many frames before them, out of its
+    context (None: the authors' shared context). In a hindsight sample the observations are
+    frames of the context video, which they never are in closed loop; a policy that reads the
+    context (``model.context_cue``) otherwise learns to copy the action at an exact match.
+    Each sample then gets its own encoded context."""
     labels: str = "dis"
     """Label source read through SceneRecord.labels: a pseudo-label name ("dis", "matching", ...)
     or "ground_truth" for the oracle-action upper bound."""
@@ -128,6 +134,8 @@ class TrainConfig:
                      "eval_every", "eval_batches"):
             if getattr(self, name) < 1:
                 raise ValueError(f"train.{name} must be >= 1, got {getattr(self, name)}")
+        if self.hide_observed is not None and self.hide_observed < 0:
+            raise ValueError(f"train.hide_observed must be >= 0, got {self.hide_observed}")
         if self.horizon_min is not None and not 1 <= self.horizon_min <= self.horizon:
             raise ValueError(f"train.horizon_min must be in [1, train.horizon={self.horizon}], got {self.horizon_min}")
         if self.batch_size % self.scenes_per_batch:

@@ -86,6 +86,18 @@ def dedup_indices(features: Tensor, threshold: float) -> np.ndarray:
     return np.asarray(keep, dtype=np.int64)
 
 
+def context_without_observed(batch: dict[str, Tensor], horizon: int, before: int) -> Tensor:
+    """Per-sample context mask (B, L): the sample's context tokens minus the frames it observes
+    (the ``horizon`` frames before its goal) and the ``before`` frames ahead of those. The goal
+    frame and everything after it stay."""
+    group, goal = batch["group"], batch["goal_index"][:, None]
+    frame = batch["ctx_index"][group]
+    observed = (frame >= goal - horizon - before) & (frame < goal)
+    mask = batch["ctx_mask"][group] & ~observed
+    empty = ~mask.any(1)  # (a context made only of observed frames keeps them rather than none)
+    return torch.where(empty[:, None], batch["ctx_mask"][group], mask)
+
+
 def select_context(candidates: np.ndarray, length: int, rng: np.random.Generator | None) -> np.ndarray:
     """At most ``length`` of ``candidates`` (sorted frame indices), one per equal-width bin: a random
     member of each bin when ``rng`` is given (augmentation), else the bin centre."""

@@ -36,7 +36,7 @@ from nolo.training.checkpoint import (
     write_config,
 )
 from nolo.training.config import Config, make_config
-from nolo.training.data import Sampler, TrainingData
+from nolo.training.data import Sampler, TrainingData, context_without_observed
 
 LOSS_NAMES = ("action", "termination", "q", "logit_reg", "temporal", "total")
 
@@ -84,7 +84,12 @@ def compute_losses(model: VNBert, batch: dict[str, Tensor], cfg: Config, augment
     if model.encoder is not None and augment:
         ctx_in = augment_images(ctx_in)
     ctx_e = model.embed_frames(ctx_in)  # (G, L, Dv) e^s of the context frames
-    memory = model.encode_context(ctx_e, batch["ctx_actions"], batch["ctx_mask"]).select(batch["group"])
+    if t.hide_observed is None:
+        memory = model.encode_context(ctx_e, batch["ctx_actions"], batch["ctx_mask"]).select(batch["group"])
+    else:  # one context per sample, without the frames the sample observes
+        g = batch["group"]
+        mask = context_without_observed(batch, t.horizon, t.hide_observed)
+        memory = model.encode_context(ctx_e[g], batch["ctx_actions"][g], mask)
     obs_e = model.embed_frames(batch["obs_inputs"])  # (B, T, Dv)
     valid = batch.get("valid")  # (B, T) real steps; samples shorter than the horizon are front-padded
     out = model.unroll(memory, obs_e, batch["goal"], valid=valid)
