@@ -133,8 +133,9 @@ def test_context_longer_than_config_is_refused():
         model.encode_context(model.embed_frames(ctx_feat), ctx_act)
 
 
-def test_gradients_reach_every_trainable_part():
-    cfg = tiny_cfg()
+@pytest.mark.parametrize("context_cue", [False, True])
+def test_gradients_reach_every_trainable_part(context_cue):
+    cfg = tiny_cfg(context_cue=context_cue)
     model = VNBert(cfg).train()
     ctx_feat, ctx_act, obs, goal = make_inputs(cfg)
     e = model.embed_frames(ctx_feat)
@@ -241,15 +242,3 @@ def test_context_cue_ignores_masked_frames_and_survives_select():
     assert state_cue[:, 21].max() < 0.999  # the masked copy of the observation is not found
     assert mem.cue_position[0, -1] == pytest.approx(1.0)
 
-
-def test_gradients_reach_every_part_with_the_context_cue():
-    cfg = tiny_cfg(context_cue=True)
-    model = VNBert(cfg).train()
-    ctx_feat, ctx_act, obs, goal = make_inputs(cfg)
-    e = model.embed_frames(ctx_feat)
-    mem = model.encode_context(e, ctx_act).select(torch.tensor([0, 1, 1]))
-    out = model.unroll(mem, model.embed_frames(obs), goal)
-    loss = out["logits"].square().mean() + out["q"].mean() + out["termination"].mean() + model.utility_head(e).mean()
-    loss.backward()
-    no_grad = [n for n, p in model.named_parameters() if p.requires_grad and (p.grad is None or p.grad.abs().sum() == 0)]
-    assert no_grad == []
