@@ -1,7 +1,7 @@
 """Offline action accuracy of a trained policy on hindsight samples of any split.
 
     .venv/bin/python benchmarks/policy_accuracy.py RUN_DIR DATASET [--split unseen_room] [--batches 8]
-        [--hide-observed W]
+        [--hide-observed W] [--shuffle-goals]
 
 Samples are built exactly as in training (goal = a frame of the video, observations = the
 `horizon` frames before it, teacher-forced), from the split's own videos and pseudo labels.
@@ -14,6 +14,10 @@ In these samples the observations are frames of the context video itself, which 
 never gets in closed loop. ``--hide-observed W`` masks out of each sample's context the frames
 of its observation window and the W frames before it (the goal frame stays), so a policy that
 only copies the video's action at an exact match loses that help.
+
+``--shuffle-goals`` gives every sample the goal of the next sample in its batch (another goal,
+mostly in the same scene) and keeps the rest: if the accuracy does not drop, the policy does
+not steer by its goal.
 """
 
 from __future__ import annotations
@@ -43,12 +47,15 @@ def main() -> None:
                          "goal, counts steps")
     ap.add_argument("--hide-observed", type=int, default=None, metavar="W",
                     help="mask the observation window's frames and the W before them out of each sample's context")
+    ap.add_argument("--shuffle-goals", action="store_true",
+                    help="give each sample another sample's goal: does the policy steer by its goal at all?")
     args = ap.parse_args()
     if args.hide_observed is not None and args.hide_observed < 0:
         ap.error(f"--hide-observed must be >= 0, got {args.hide_observed}")
     torch.set_num_threads(1)
     model, cfg = load_policy(args.run_dir)
     cfg.train.split = args.split
+    cfg.train.negative_goals = 0.0  # score the policy on goals it is meant to reach
     trained_horizon = cfg.train.horizon
     if args.horizon is not None:
         cfg.train.horizon, cfg.train.horizon_min = args.horizon, None
@@ -68,7 +75,8 @@ def main() -> None:
                 mask = context_without_observed(b, cfg.train.horizon, args.hide_observed)
                 memory = model.encode_context(ctx_e[g], b["ctx_actions"][g], mask)
             valid = b["valid"]  # real (not padded) steps of shorter samples
-            out = model.unroll(memory, model.embed_frames(b["obs_inputs"]), b["goal"], valid=valid)
+            goal = b["goal"].roll(1, 0) if args.shuffle_goals else b["goal"]
+            out = model.unroll(memory, model.embed_frames(b["obs_inputs"]), goal, valid=valid)
             logits, q = out["logits"], out["q"]
             allowed = allowed_actions(logits.reshape(-1, logits.shape[-1]), cfg.train.bcq_beta).reshape(logits.shape)
             keep = valid.numpy().ravel()
@@ -83,6 +91,7 @@ def main() -> None:
             stop_other.append(p_stop[:, :-1][valid[:, :-1]].numpy())
     names = [ACTION_NAMES[a] for a in range(3)]
     hidden = "" if args.hide_observed is None else f", observed frames hidden from the context (W = {args.hide_observed})"
+    hidden += ", each sample given another sample's goal" if args.shuffle_goals else ""
     print(f"# Offline action accuracy: {args.run_dir} on {args.split} ({head.sum()} steps){hidden}\n")
     for title, m in (("policy head argmax", head), ("inference rule (A^beta, argmax Q)", rule)):
         print(f"**{title}**: {100 * np.trace(m) / m.sum():.1f} %\n")

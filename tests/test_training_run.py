@@ -125,6 +125,33 @@ def test_observed_frames_can_be_hidden_from_each_samples_context(tiny_root, tmp_
     assert result["step"] == 2 and np.isfinite(result["history"][-1]["total"])
 
 
+def test_negative_goals_are_far_frames_never_reached(tiny_root, tmp_path):
+    cfg = make_config("cpu", tiny("train.negative_goals=0.5 train.steps=2"))
+    data = TrainingData(cfg, tiny_root, log=lambda m: None)
+    sampler, h = Sampler(data, cfg, seed=0), cfg.train.horizon
+    batch = sampler.sample(32)
+    done, terminal = batch["done"], batch["terminal"]
+    assert terminal[:, -1].eq(1).all() and terminal[:, :-1].eq(0).all()  # every sample ends on its last step
+    assert done[:, :-1].eq(0).all() and torch.equal(batch["reward"], done)
+    reached = done[:, -1].bool()
+    assert 0 < reached.sum() < 32  # both kinds in one batch (p = 0.5, 32 draws)
+    for i in range(32):
+        sd = data.scenes[int(batch["scene_index"][batch["group"][i]])]
+        end = int(batch["goal_index"][i])
+        same = (sd.goal == batch["goal"][i]).all(1).nonzero().ravel().tolist()
+        if reached[i]:
+            assert end in same
+        else:  # a frame at least `horizon` from the observation window [end - h, end]
+            assert any(j < end - 2 * h or j > end + h for j in same)
+    # the window's neighbourhood covering the whole video: the farthest end is taken
+    assert sampler._far_frame(10, 2, 8, 5) in (0, 9) and sampler._far_frame(10, 6, 8, 5) == 0
+    assert sampler._far_frame(10, 1, 3, 5) == 9
+    with pytest.raises(ValueError, match="negative_goals"):
+        make_config("cpu", tiny("train.negative_goals=1.0"))
+    result = train("cpu", tiny_root, tmp_path / "run", tiny("train.negative_goals=0.5 train.steps=2"))
+    assert result["step"] == 2 and np.isfinite(result["history"][-1]["total"])
+
+
 def test_short_run_learns_and_writes_its_artifacts(tiny_root, tmp_path):
     run = tmp_path / "run"
     result = train("cpu", tiny_root, run, tiny("train.steps=80 train.lr=1e-3 train.checkpoint_every=40"))

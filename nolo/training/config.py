@@ -38,6 +38,13 @@ class TrainConfig:
     frames of the context video, which they never are in closed loop; a policy that reads the
     context (``model.context_cue``) otherwise learns to copy the action at an exact match.
     Each sample then gets its own encoded context."""
+    negative_goals: float = 0.0
+    """Fraction of samples whose goal is swapped for a far frame of the same video (at least
+    ``horizon`` frames from the observation window): reward 0 and no STOP at any step, the last
+    step still ends the sample. 0: every goal is reached, as the authors train; then every
+    sample's return is gamma^(steps left) whatever the goal, and Q need not look at the goal
+    (measured: giving every hindsight sample another sample's goal leaves the actions as right
+    as before)."""
     labels: str = "dis"
     """Label source read through SceneRecord.labels: a pseudo-label name ("dis", "matching", ...)
     or "ground_truth" for the oracle-action upper bound."""
@@ -140,6 +147,8 @@ class TrainConfig:
             raise ValueError(f"train.horizon_min must be in [1, train.horizon={self.horizon}], got {self.horizon_min}")
         if self.batch_size % self.scenes_per_batch:
             raise ValueError(f"train.batch_size ({self.batch_size}) must be a multiple of train.scenes_per_batch ({self.scenes_per_batch})")
+        if not 0 <= self.negative_goals < 1:
+            raise ValueError(f"train.negative_goals must be in [0, 1), got {self.negative_goals}")
         if not 0 <= self.token_drop < 1:
             raise ValueError(f"train.token_drop must be in [0, 1), got {self.token_drop}")
         if not 0 < self.tau <= 1:

@@ -7,6 +7,11 @@ A sample from scene i with goal index idx (horizon <= idx < N):
     actions       = labels of those steps as semantic classes (nolo.actions.to_semantic,
                     run lengths counted over the whole video)
     reward = done = 1 at the last step only (its action reaches the goal frame)
+    terminal      = 1 at the last step (the sample ends there; Q does not bootstrap past it)
+
+With train.negative_goals = p, a sample's goal is, with probability p, a far frame of the same
+video instead (at least ``horizon`` frames from the observation window): reward = done = 0 at
+every step, so Q learns which goals the steps lead to rather than only how many steps are left.
     context       = the whole video (shortened to model.context_length tokens if selected)
 
 With train.drop_blocked (default) the video is first shortened to its moving frames: a pair the
@@ -210,6 +215,14 @@ class Sampler:
     def set_state(self, state: dict) -> None:
         self.rng.bit_generator.state = state
 
+    def _far_frame(self, n: int, start: int, end: int, gap: int) -> int:
+        """A frame at least ``gap`` frames away from the window [start, end]; the farthest end of
+        the video when no frame is that far."""
+        far = np.concatenate([np.arange(0, max(0, start - gap)), np.arange(min(n, end + gap + 1), n)])
+        if len(far) == 0:
+            return 0 if start >= n - 1 - end else n - 1
+        return int(far[self.rng.integers(len(far))])
+
     def sample(self, batch_size: int | None = None, augment: bool | None = None) -> dict[str, Tensor]:
         m, t = self.cfg.model, self.cfg.train
         B = batch_size or t.batch_size
@@ -220,7 +233,7 @@ class Sampler:
         per = [B // G + (1 if g < B % G else 0) for g in range(G)]
         L = min(m.context_length, max(len(self.data.scenes[s].candidates) for s in scene_ids))
         ctx_inputs, ctx_actions, ctx_mask, ctx_len, ctx_index = [], [], [], [], []
-        obs, goal, actions, conf, group, valid, goal_index = [], [], [], [], [], [], []
+        obs, goal, actions, conf, group, valid, goal_index, reached = [], [], [], [], [], [], [], []
         for g, s in enumerate(scene_ids):
             sd = self.data.scenes[s]
             vis = self.data.visual_inputs(sd.scene_id)
@@ -253,26 +266,33 @@ class Sampler:
                 steps = np.arange(gi - t.horizon, gi)
                 valid.append(steps >= gi - length)  # a shorter sample is front-padded
                 obs.append(vis[torch.from_numpy(steps)])
-                goal.append(sd.goal[gi])
+                shown = gi
+                if t.negative_goals > 0 and self.rng.random() < t.negative_goals:
+                    shown = self._far_frame(sd.num_frames, gi - t.horizon, gi, t.horizon)
+                reached.append(shown == gi)
+                goal.append(sd.goal[shown])
                 actions.append(sd.semantic[steps])
                 conf.append(sd.confidence[steps])
                 group.append(g)
                 goal_index.append(gi)
-        done = torch.zeros(B, t.horizon)
-        done[:, -1] = 1.0
+        terminal = torch.zeros(B, t.horizon)
+        terminal[:, -1] = 1.0
+        done = terminal * torch.tensor(reached, dtype=torch.float32)[:, None]  # a negative goal is never reached
         return {
             "ctx_inputs": torch.stack(ctx_inputs),
             "ctx_actions": torch.from_numpy(np.stack(ctx_actions)),
             "ctx_mask": torch.from_numpy(np.stack(ctx_mask)),
             "ctx_len": torch.tensor(ctx_len),
             "ctx_index": torch.from_numpy(np.stack(ctx_index).astype(np.int64)),  # frame of each token, -1: padding
-            "goal_index": torch.tensor(goal_index),  # frame of each goal; the observations are the frames before it
+            "goal_index": torch.tensor(goal_index),  # the frame after each observation window (its goal unless negative)
             "group": torch.tensor(group),
+            "scene_index": torch.from_numpy(np.asarray(scene_ids, dtype=np.int64)),  # (G,) into TrainingData.scenes
             "obs_inputs": torch.stack(obs),
             "goal": torch.stack(goal).float(),
             "actions": torch.from_numpy(np.stack(actions)),
             "confidence": torch.from_numpy(np.stack(conf)),
             "reward": done.clone(),
             "done": done,
+            "terminal": terminal,
             "valid": torch.from_numpy(np.stack(valid)),
         }

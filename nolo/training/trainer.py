@@ -107,10 +107,11 @@ def compute_losses(model: VNBert, batch: dict[str, Tensor], cfg: Config, augment
     if not t.bc_only:
         with torch.no_grad():
             q_target = model.q_target(out["states"]).float()
-        # the next state of step t is step t + 1; the last step is terminal (done = 1) so its
-        # bootstrap term is multiplied by zero: pad it with zeros.
+        # the next state of step t is step t + 1; the last step is terminal (the sample ends; for
+        # a reached goal also done) so its bootstrap term is multiplied by zero: pad it with zeros.
         nxt = lambda x: torch.cat([x[:, 1:], torch.zeros_like(x[:, :1])], 1)  # noqa: E731
-        y = L.bcq_target(reward, done, nxt(logits.detach()), nxt(q.detach()), nxt(q_target), t.gamma, t.bcq_beta)
+        terminal = batch.get("terminal", done)
+        y = L.bcq_target(reward, terminal, nxt(logits.detach()), nxt(q.detach()), nxt(q_target), t.gamma, t.bcq_beta)
         parts["q"] = L.bcq_loss(q, actions, y, step_weight)
     if t.temporal and t.temporal_weight > 0:
         rows, pos = L.sample_frame_pairs(batch["ctx_len"], t.temporal_pairs)
