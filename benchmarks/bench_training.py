@@ -58,6 +58,7 @@ def synthetic_batch(cfg, batch_size: int, seed: int = 0) -> dict[str, torch.Tens
         "confidence": torch.ones(batch_size, T),
         "reward": done.clone(),
         "done": done,
+        "terminal": done.clone(),
     }
 
 

@@ -29,7 +29,7 @@ import torch
 
 from nolo.actions import ACTION_NAMES
 from nolo.model.vn_bert import allowed_actions
-from nolo.training.data import Sampler, TrainingData, context_without_observed
+from nolo.training.data import Sampler, TrainingData, batch_memory
 from nolo.training.trainer import load_policy
 
 
@@ -52,6 +52,8 @@ def main() -> None:
     args = ap.parse_args()
     if args.hide_observed is not None and args.hide_observed < 0:
         ap.error(f"--hide-observed must be >= 0, got {args.hide_observed}")
+    if args.shuffle_goals and args.batch_size < 2:
+        ap.error(f"--shuffle-goals needs --batch-size >= 2 (another sample's goal), got {args.batch_size}")
     torch.set_num_threads(1)
     model, cfg = load_policy(args.run_dir)
     cfg.train.split = args.split
@@ -68,12 +70,7 @@ def main() -> None:
         for _ in range(args.batches):
             b = sampler.sample(args.batch_size, augment=False)
             ctx_e = model.embed_frames(b["ctx_inputs"])
-            if args.hide_observed is None:
-                memory = model.encode_context(ctx_e, b["ctx_actions"], b["ctx_mask"]).select(b["group"])
-            else:  # one context per sample, without the frames it observes
-                g = b["group"]
-                mask = context_without_observed(b, cfg.train.horizon, args.hide_observed)
-                memory = model.encode_context(ctx_e[g], b["ctx_actions"][g], mask)
+            memory = batch_memory(model, b, ctx_e, cfg.train.horizon, args.hide_observed)
             valid = b["valid"]  # real (not padded) steps of shorter samples
             goal = b["goal"].roll(1, 0) if args.shuffle_goals else b["goal"]
             out = model.unroll(memory, model.embed_frames(b["obs_inputs"]), goal, valid=valid)

@@ -8,11 +8,11 @@ A sample from scene i with goal index idx (horizon <= idx < N):
                     run lengths counted over the whole video)
     reward = done = 1 at the last step only (its action reaches the goal frame)
     terminal      = 1 at the last step (the sample ends there; Q does not bootstrap past it)
+    context       = the whole video (shortened to model.context_length tokens if selected)
 
 With train.negative_goals = p, a sample's goal is, with probability p, a far frame of the same
 video instead (at least ``horizon`` frames from the observation window): reward = done = 0 at
 every step, so Q learns which goals the steps lead to rather than only how many steps are left.
-    context       = the whole video (shortened to model.context_length tokens if selected)
 
 With train.drop_blocked (default) the video is first shortened to its moving frames: a pair the
 labeler flags as static (a blocked MoveForward) drops its second frame and its label, so every
@@ -36,7 +36,7 @@ from torch import Tensor
 from nolo.actions import to_semantic
 from nolo.data.dataset import Dataset, SceneRecord
 from nolo.model.encoders import FeatureCache, build_goal_encoder, resize_frames
-from nolo.model.vn_bert import NO_ACTION
+from nolo.model.vn_bert import NO_ACTION, ContextMemory, VNBert
 from nolo.training.config import Config
 
 
@@ -101,6 +101,16 @@ def context_without_observed(batch: dict[str, Tensor], horizon: int, before: int
     mask = batch["ctx_mask"][group] & ~observed
     empty = ~mask.any(1)  # (a context made only of observed frames keeps them rather than none)
     return torch.where(empty[:, None], batch["ctx_mask"][group], mask)
+
+
+def batch_memory(model: VNBert, batch: dict[str, Tensor], ctx_e: Tensor, horizon: int, hide_observed: int | None) -> ContextMemory:
+    """The encoded context of every sample (B rows): each video encoded once and shared by its
+    samples, or with ``hide_observed`` one encoding per sample without the frames it observes."""
+    if hide_observed is None:
+        return model.encode_context(ctx_e, batch["ctx_actions"], batch["ctx_mask"]).select(batch["group"])
+    g = batch["group"]
+    mask = context_without_observed(batch, horizon, hide_observed)
+    return model.encode_context(ctx_e[g], batch["ctx_actions"][g], mask)
 
 
 def select_context(candidates: np.ndarray, length: int, rng: np.random.Generator | None) -> np.ndarray:
@@ -218,10 +228,12 @@ class Sampler:
     def _far_frame(self, n: int, start: int, end: int, gap: int) -> int:
         """A frame at least ``gap`` frames away from the window [start, end]; the farthest end of
         the video when no frame is that far."""
-        far = np.concatenate([np.arange(0, max(0, start - gap)), np.arange(min(n, end + gap + 1), n)])
-        if len(far) == 0:
+        before, after = max(0, start - gap), min(n, end + gap + 1)  # frames [0, before) and [after, n)
+        count = before + n - after
+        if count == 0:
             return 0 if start >= n - 1 - end else n - 1
-        return int(far[self.rng.integers(len(far))])
+        k = int(self.rng.integers(count))
+        return k if k < before else after + k - before
 
     def sample(self, batch_size: int | None = None, augment: bool | None = None) -> dict[str, Tensor]:
         m, t = self.cfg.model, self.cfg.train

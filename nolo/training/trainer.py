@@ -36,7 +36,7 @@ from nolo.training.checkpoint import (
     write_config,
 )
 from nolo.training.config import Config, make_config
-from nolo.training.data import Sampler, TrainingData, context_without_observed
+from nolo.training.data import Sampler, TrainingData, batch_memory
 
 LOSS_NAMES = ("action", "termination", "q", "logit_reg", "temporal", "total")
 
@@ -84,12 +84,7 @@ def compute_losses(model: VNBert, batch: dict[str, Tensor], cfg: Config, augment
     if model.encoder is not None and augment:
         ctx_in = augment_images(ctx_in)
     ctx_e = model.embed_frames(ctx_in)  # (G, L, Dv) e^s of the context frames
-    if t.hide_observed is None:
-        memory = model.encode_context(ctx_e, batch["ctx_actions"], batch["ctx_mask"]).select(batch["group"])
-    else:  # one context per sample, without the frames the sample observes
-        g = batch["group"]
-        mask = context_without_observed(batch, t.horizon, t.hide_observed)
-        memory = model.encode_context(ctx_e[g], batch["ctx_actions"][g], mask)
+    memory = batch_memory(model, batch, ctx_e, t.horizon, t.hide_observed)
     obs_e = model.embed_frames(batch["obs_inputs"])  # (B, T, Dv)
     valid = batch.get("valid")  # (B, T) real steps; samples shorter than the horizon are front-padded
     out = model.unroll(memory, obs_e, batch["goal"], valid=valid)
@@ -110,8 +105,7 @@ def compute_losses(model: VNBert, batch: dict[str, Tensor], cfg: Config, augment
         # the next state of step t is step t + 1; the last step is terminal (the sample ends; for
         # a reached goal also done) so its bootstrap term is multiplied by zero: pad it with zeros.
         nxt = lambda x: torch.cat([x[:, 1:], torch.zeros_like(x[:, :1])], 1)  # noqa: E731
-        terminal = batch.get("terminal", done)
-        y = L.bcq_target(reward, terminal, nxt(logits.detach()), nxt(q.detach()), nxt(q_target), t.gamma, t.bcq_beta)
+        y = L.bcq_target(reward, batch["terminal"], nxt(logits.detach()), nxt(q.detach()), nxt(q_target), t.gamma, t.bcq_beta)
         parts["q"] = L.bcq_loss(q, actions, y, step_weight)
     if t.temporal and t.temporal_weight > 0:
         rows, pos = L.sample_frame_pairs(batch["ctx_len"], t.temporal_pairs)
