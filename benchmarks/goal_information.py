@@ -43,7 +43,7 @@ from torch import Tensor, nn
 
 from nolo.actions import NUM_SEMANTIC_ACTIONS, to_semantic
 from nolo.data.dataset import Dataset, DatasetError
-from nolo.model.encoders import build_encoder, resize_frames
+from nolo.model.encoders import FeatureCache, build_encoder
 
 IMAGE_SIZE = 128
 ENCODER = "efficientnet_lite0"
@@ -51,34 +51,39 @@ COLUMNS = 4
 PROBES = ("observation", "observation + goal", "observation + goal bearing")
 
 
-def column_features(scene, encoder: nn.Module, cache_dir: Path) -> Tensor:
-    """(N, COLUMNS, D) features of every frame: the encoder's last feature map, averaged over rows."""
-    from safetensors.torch import load_file, save_file
+class ColumnEncoder(nn.Module):
+    """The frame encoder's last feature map averaged over rows: (B, COLUMNS * D), flattened so
+    that the project's FeatureCache stores it like any other per-frame feature."""
 
-    path = cache_dir / f"{scene.scene_id}__{ENCODER}__{IMAGE_SIZE}px.safetensors"
-    if path.is_file():
-        feats = load_file(str(path))["columns"]
-        if len(feats) == scene.num_frames:
-            return feats.float()
-    frames = resize_frames(scene.frames(), IMAGE_SIZE)
+    def __init__(self):
+        super().__init__()
+        self.frame_encoder = build_encoder(ENCODER)
+
+    def forward(self, images: Tensor) -> Tensor:
+        enc = self.frame_encoder
+        fmap = enc.backbone.forward_features((images - enc.mean) / enc.std)  # (B, D, h, w)
+        return F.adaptive_avg_pool2d(fmap, (1, COLUMNS)).flatten(1).reshape(len(images), -1, COLUMNS).transpose(1, 2).flatten(1)
+
+
+def column_features(scenes, cache: FeatureCache) -> list[Tensor]:
+    """(N, COLUMNS, D) features of every frame of each scene, encoded once and cached."""
+    encoder = ColumnEncoder().eval()
     out = []
-    with torch.no_grad():
-        for i in range(0, len(frames), 64):
-            x = (frames[i : i + 64].float() / 255.0 - encoder.mean) / encoder.std
-            fmap = encoder.backbone.forward_features(x)  # (B, D, h, w)
-            out.append(F.adaptive_avg_pool2d(fmap, (1, COLUMNS))[:, :, 0].transpose(1, 2))
-    feats = torch.cat(out).contiguous()
-    tmp = path.with_suffix(".tmp")
-    save_file({"columns": feats.half()}, str(tmp))
-    tmp.replace(path)  # atomic: a killed run leaves no half-written cache
-    return feats
+    for i, scene in enumerate(scenes):
+        try:
+            feats = cache.get(scene, f"{ENCODER}_columns", IMAGE_SIZE, None, encoder=encoder)
+        except DatasetError as exc:
+            sys.exit(f"error: {exc}")
+        out.append(feats.reshape(len(feats), COLUMNS, -1))
+        print(f"\r  features: {i + 1}/{len(scenes)} scenes", end="", file=sys.stderr, flush=True)
+    print(file=sys.stderr)
+    return out
 
 
-def hindsight_samples(scenes, encoder, cache_dir: Path, labels: str, k_max: int, semantic: bool, rng):
+def hindsight_samples(scenes, columns: list[Tensor], labels: str, k_max: int, semantic: bool, rng):
     """Every step t of every video with a goal k ~ U[1, k_max] steps later (the last frame at most)."""
     obs, goal, target, turned = [], [], [], []
-    for i, scene in enumerate(scenes):
-        cols = column_features(scene, encoder, cache_dir)
+    for scene, cols in zip(scenes, columns, strict=True):
         actions = np.asarray(scene.labels(labels).actions)
         y = to_semantic(actions) if semantic else actions
         n = len(actions)
@@ -88,8 +93,6 @@ def hindsight_samples(scenes, encoder, cache_dir: Path, labels: str, k_max: int,
         goal.append(cols[g])
         target.append(torch.as_tensor(y, dtype=torch.int64))
         turned.append(torch.as_tensor(scene.actions[:n] != 0))
-        print(f"\r  {i + 1}/{len(scenes)} scenes", end="", file=sys.stderr, flush=True)
-    print(file=sys.stderr)
     return torch.cat(obs), torch.cat(goal), torch.cat(target), torch.cat(turned)
 
 
@@ -156,6 +159,9 @@ def main() -> None:
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--threads", type=int, default=1)
     args = ap.parse_args()
+    for name in ("epochs", "threads"):
+        if getattr(args, name) < 1:
+            ap.error(f"--{name} must be >= 1, got {getattr(args, name)}")
     torch.set_num_threads(args.threads)
     try:
         ds = Dataset(args.dataset)
@@ -169,9 +175,8 @@ def main() -> None:
         missing = [s.scene_id for s in scenes if not s.has_labels(args.labels)]
         if missing:
             sys.exit(f"error: {len(missing)} scenes have no {args.labels!r} labels (first: {missing[0]}); run nolo label first")
-    cache_dir = Path(args.dataset) / ".nolo_cache" / "columns"
-    cache_dir.mkdir(parents=True, exist_ok=True)
-    encoder = build_encoder(ENCODER).eval()
+    cache = FeatureCache(Path(args.dataset) / ".nolo_cache" / "columns")
+    train_cols, test_cols = column_features(train_scenes, cache), column_features(test_scenes, cache)
     classes = NUM_SEMANTIC_ACTIONS if args.semantic else 3
     start = time.time()
     print(f"# Goal information in hindsight samples: {args.family}, {args.labels} labels, "
@@ -181,8 +186,8 @@ def main() -> None:
     print("|---|---|---|---|---|")
     for k_max in args.goal_steps:
         rng = np.random.default_rng(args.seed)
-        tr_obs, tr_goal, tr_y, _ = hindsight_samples(train_scenes, encoder, cache_dir, args.labels, k_max, args.semantic, rng)
-        te_obs, te_goal, te_y, te_turned = hindsight_samples(test_scenes, encoder, cache_dir, args.labels, k_max, args.semantic, rng)
+        tr_obs, tr_goal, tr_y, _ = hindsight_samples(train_scenes, train_cols, args.labels, k_max, args.semantic, rng)
+        te_obs, te_goal, te_y, te_turned = hindsight_samples(test_scenes, test_cols, args.labels, k_max, args.semantic, rng)
         inp = Inputs(tr_obs)
         shuffled = torch.from_numpy(rng.permutation(len(te_goal)))
         for name in PROBES:
