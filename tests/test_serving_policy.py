@@ -136,6 +136,26 @@ def test_stop_when_the_termination_head_fires_and_any_resolution(run):
     assert never.act(np.full((200, 120, 3), 90, np.uint8)) in (0, 1, 2)
 
 
+def test_stop_threshold_defaults_to_the_runs_own(run):
+    from nolo.serving.policy import default_stop_threshold
+    from nolo.training.config import make_config
+
+    _, run_dir = run  # trained on samples of one length: its termination head counts steps
+    assert NoloPolicy(run_dir).stop_threshold == 1.0 and NoloPolicy(run_dir, stop_threshold=0.3).stop_threshold == 0.3
+    assert default_stop_threshold(make_config("cpu", "train.horizon_min=2")) == 0.5
+    assert default_stop_threshold(make_config("cpu")) == 1.0
+    # evaluating it under the Habitat rule (success needs a STOP) says so
+    from nolo.evaluation.api import _warn_policies_that_never_stop
+
+    with pytest.warns(UserWarning, match="never stops by default"):
+        _warn_policies_that_never_stop({"NOLO": [{"kind": "nolo", "run_dir": str(run_dir)}]})
+    import warnings
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        _warn_policies_that_never_stop({"NOLO": {"kind": "nolo", "run_dir": str(run_dir), "stop_threshold": 0.5}})
+
+
 def test_context_without_labels_is_pseudo_labelled(run):
     root, run_dir = run
     scene = Dataset(root).scenes()[0]

@@ -7,7 +7,7 @@ from nolo.training.config import Config, config_differences, make_config
 
 def test_presets():
     cpu = make_config("cpu")
-    assert cpu.preset == "cpu" and cpu.model.hidden == 192 and cpu.train.batch_size == 8
+    assert cpu.preset == "cpu" and cpu.model.hidden == 192 and cpu.train.batch_size == 8 and cpu.train.horizon == 5
     paper = make_config("paper")
     assert paper.train.lr == 1e-4 and paper.train.betas == (0.9, 0.95) and paper.train.weight_decay == 0.1
     assert paper.train.gamma == 0.99 and paper.train.bcq_beta == 0.5 and paper.train.tau == 0.005

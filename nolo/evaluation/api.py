@@ -83,6 +83,23 @@ def parse_methods(items: list[str]) -> dict[str, list[dict]]:
     return out
 
 
+def _warn_policies_that_never_stop(methods: dict[str, Any]) -> None:
+    """Under the Habitat rule only a STOP succeeds; a NOLO run left to its own threshold may never stop."""
+    import warnings
+
+    from nolo.serving.policy import default_stop_threshold
+    from nolo.training.checkpoint import read_config
+
+    for name, specs in methods.items():
+        for spec in specs if isinstance(specs, list) else [specs]:
+            if isinstance(spec, dict) and spec.get("kind") == "nolo" and spec.get("stop_threshold") is None \
+                    and Path(spec.get("run_dir", ""), "config.json").is_file() \
+                    and default_stop_threshold(read_config(spec["run_dir"])) >= 1.0:
+                warnings.warn(f"method {name!r}: success='stop' needs a STOP, but {spec['run_dir']} was trained on samples "
+                              "of one length, so its policy never stops by default; pass stop_threshold (e.g. 0.5)",
+                              stacklevel=3)
+
+
 def evaluate(
     dataset_root: str | os.PathLike,
     methods: dict[str, Any],
@@ -115,6 +132,8 @@ def evaluate(
     else:
         raise ValueError(f"unknown protocol {protocol!r}; choose from random, trajectory, both")
     scenes = select_scenes(dataset_root, splits, scene_ids)
+    if success == "stop":
+        _warn_policies_that_never_stop(methods)
     out_dir = Path(out_dir)
     results = out_dir / "results.jsonl"
     cfg = RunConfig(max_steps=max_steps, success=success)

@@ -13,6 +13,14 @@ A^beta = {a : pi(a) / max pi > beta} (beta = 0.5); with probability epsilon (0.9
 allowed action with the highest Q, otherwise a uniformly random allowed one; the chosen
 semantic action runs for its repeat count; STOP as soon as the termination head's stop
 probability exceeds `stop_threshold`. Frames of any resolution are resized to the model's.
+
+`stop_threshold=None` (the default) lets the run decide: 0.5 when it was trained on samples
+of random length (`train.horizon_min`), never (1.0) when every sample had the same length.
+Then each sample reaches its goal the same number of steps after the recurrent state starts,
+and the termination head learns to count steps instead of recognising the goal (measured:
+trained with `train.horizon=5` it fires on the 5th step whatever the goal). Under the paper's
+success rule (the episode ends as soon as the goal is visible within 1 m) STOP is never needed;
+under the Habitat rule (success needs a STOP) pass a threshold.
 `unstick` (on by default) is the authors' RoboTHOR evaluation rule, not in the paper: when a
 MoveForward left the frame unchanged (blocked) and would be repeated, a random turn is taken
 instead. The policy is trained without blocked moves (train.drop_blocked), so it has never
@@ -38,6 +46,12 @@ from nolo.actions import Action, from_semantic
 from nolo.model.vn_bert import RANK_BY, default_rank_by
 
 CONTEXT_CACHE_SIZE = 4
+
+
+def default_stop_threshold(cfg) -> float:
+    """A run's own STOP threshold: 0.5 if it learned from samples of random length, else never
+    (1.0): with one fixed sample length its termination head counts steps (module docstring)."""
+    return 0.5 if cfg.train.horizon_min is not None else 1.0
 
 
 def load_image(image) -> np.ndarray:
@@ -91,7 +105,7 @@ class NoloPolicy:
     name = "nolo"
 
     def __init__(self, run_dir: str | os.PathLike, device: str = "cpu", beta: float = 0.5, epsilon: float = 0.999,
-                 stop_threshold: float = 0.5, seed: int = 0, label_backend: str = "dis", num_threads: int | None = 1,
+                 stop_threshold: float | None = None, seed: int = 0, label_backend: str = "dis", num_threads: int | None = 1,
                  unstick: bool = True, update_every_frame: bool = True, rank_by: str | None = None):
         from nolo.training.inference import NavigationPolicy
 
@@ -102,8 +116,11 @@ class NoloPolicy:
         if num_threads:
             # one thread per process: evaluation runs several workers on few cores
             torch.set_num_threads(int(num_threads))
-        self._net = NavigationPolicy(run_dir, device=device, beta=beta, epsilon=epsilon, stop_threshold=stop_threshold, seed=seed)
+        self._net = NavigationPolicy(run_dir, device=device, beta=beta, epsilon=epsilon, seed=seed)
         self.model, self.cfg, self.device = self._net.model, self._net.cfg, self._net.device
+        if stop_threshold is None:
+            stop_threshold = default_stop_threshold(self.cfg)
+        self._net.stop_threshold = float(stop_threshold)
         self.beta, self.epsilon, self.stop_threshold = float(beta), float(epsilon), float(stop_threshold)
         # the allowed actions are ranked by Q (BCQ); a BC run, whose Q head never trained, by its policy
         self.rank_by = default_rank_by(self.cfg.train.bc_only) if rank_by is None else rank_by

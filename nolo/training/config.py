@@ -24,7 +24,12 @@ class TrainConfig:
     """Context videos per update; the batch's samples are split evenly among them and each
     context is encoded once (authors: one scene at a time)."""
     horizon: int = 30
-    """Steps per sample: observations are the ``horizon`` frames before the goal frame."""
+    """Steps per sample: observations are the ``horizon`` frames before the goal frame (the
+    authors: 30). The ``cpu`` preset uses 5: the collector's actions do not depend on where it
+    goes, so a goal 30 steps ahead tells almost nothing about the next action and the policy
+    learns to ignore it, while a goal at most 5 steps ahead tells the turn (measured, 3 seeds
+    each: NOLO 23.0 -> 35.6 % SR on the unseen rooms, NOLO-C 28.9 -> 37.8 %, BC 20.0 -> 40.0 %;
+    docs/evaluation.md)."""
     horizon_min: int | None = None
     """Shortest sample: each sample's length is drawn uniformly from [horizon_min, horizon]
     (front-padded to ``horizon`` and masked). None: every sample is ``horizon`` steps, as the
@@ -132,7 +137,8 @@ class TrainConfig:
     def cpu(cls, **overrides: Any) -> TrainConfig:
         # One thread: on a shared 2-core machine two OpenMP threads per process were measured up
         # to 25x slower than one (spin-waiting on a busy core); use 2 on an idle machine.
-        base = dict(steps=1500, batch_size=8, scenes_per_batch=2, num_threads=1, checkpoint_every=250)
+        # horizon 5: near goals, which tell the next action (see ``horizon``)
+        base = dict(steps=1500, batch_size=8, scenes_per_batch=2, horizon=5, num_threads=1, checkpoint_every=250)
         base.update(overrides)
         return cls(**base)
 
