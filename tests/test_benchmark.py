@@ -63,6 +63,7 @@ def test_benchmark_trains_every_seed_evaluates_and_resumes(sim, two_scenes, tmp_
     assert "NOLO(M)" in text and "Random" in text and "comparison" in text and "stop_threshold=1.0" in text
     records = [json.loads(line) for line in (out / "results" / "apartments" / "results.jsonl").read_text().splitlines()]
     assert {r["spec"].get("stop_threshold") for r in records if r["method"] != "Random"} == {1.0}
+    assert {r.get("stop_threshold") for r in records if r["method"] != "Random"} == {1.0}  # the threshold in force
     # NOLO x 2 seeds + NOLO(M) x 1 seed + random, 1 episode each
     assert result["results"]["apartments"]["episodes"] == 4
     assert any("3 runs, 2 at a time" in m for m in logs)

@@ -289,6 +289,8 @@ def run_chunk(task: dict, sim=None, progress=None) -> list[dict]:
                 continue
             rec = run_episode(sim, policy, scene, ep, frames, actions, cfg, seed=int(task["seed"]))
             rec = {"method": task["method"], "seed": int(task["seed"]), "labels": task["labels"], "spec": spec, **rec}
+            if hasattr(policy, "stop_threshold"):  # the threshold in force, also where the spec left it to the run
+                rec["stop_threshold"] = float(policy.stop_threshold)
             append_result(task["results"], rec)
             out.append(rec)
             if progress is not None:
