@@ -21,6 +21,7 @@ and the termination head learns to count steps instead of recognising the goal (
 trained with `train.horizon=5` it fires on the 5th step whatever the goal). Under the paper's
 success rule (the episode ends as soon as the goal is visible within 1 m) STOP is never needed;
 under the Habitat rule (success needs a STOP) pass a threshold.
+
 `unstick` (on by default) is the authors' RoboTHOR evaluation rule, not in the paper: when a
 MoveForward left the frame unchanged (blocked) and would be repeated, a random turn is taken
 instead. The policy is trained without blocked moves (train.drop_blocked), so it has never

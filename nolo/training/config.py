@@ -28,7 +28,7 @@ class TrainConfig:
     authors: 30). The ``cpu`` preset uses 5: the collector's actions do not depend on where it
     goes, so a goal 30 steps ahead tells almost nothing about the next action and the policy
     learns to ignore it, while a goal at most 5 steps ahead tells the turn (measured, 3 seeds
-    each: NOLO 23.0 -> 35.6 % SR on the unseen rooms, NOLO-C 28.9 -> 37.8 %, BC 20.0 -> 40.0 %;
+    each: NOLO 23.0 -> 40.0 % SR on the unseen rooms, NOLO-C 28.9 -> 37.8 %, BC 20.0 -> 40.0 %;
     docs/evaluation.md)."""
     horizon_min: int | None = None
     """Shortest sample: each sample's length is drawn uniformly from [horizon_min, horizon]
