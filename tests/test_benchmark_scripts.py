@@ -1,0 +1,71 @@
+"""The analysis scripts in benchmarks/ that README numbers come from: they run on a small
+dataset and print the tables they promise, and bad arguments get one-line errors."""
+
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+import torch
+
+sys.path.insert(0, str(Path(__file__).parent))
+from conftest_training import TINY_OVERRIDES, make_tiny_dataset  # noqa: E402
+
+from nolo.training import train  # noqa: E402
+
+BENCH = Path(__file__).parent.parent / "benchmarks"
+torch.set_num_threads(1)
+
+
+def run_script(name, *args):
+    return subprocess.run([sys.executable, str(BENCH / name), *map(str, args)], capture_output=True, text=True, timeout=300)
+
+
+@pytest.fixture(scope="module")
+def tiny(tmp_path_factory):
+    root = make_tiny_dataset(tmp_path_factory.mktemp("tiny") / "data", n_scenes=2, num_frames=48)
+    run_dir = tmp_path_factory.mktemp("run") / "r"
+    train("cpu", root, run_dir, TINY_OVERRIDES + " train.steps=2")
+    return root, run_dir
+
+
+def test_label_accuracy_counts_every_pair(tiny):
+    root, _ = tiny
+    out = run_script("label_accuracy.py", root, "--name", "dis")
+    assert out.returncode == 0, out.stderr
+    # 2 scenes of 48 frames: 47 pairs each; the labels are the true actions with ~10 % redrawn
+    assert "| tiny | 2 | 94 |" in out.stdout
+    overall = float(out.stdout.split("Overall: ")[1].split(" %")[0])
+    assert 80.0 <= overall < 100.0
+
+
+def test_policy_accuracy_prints_both_rules_and_the_stop_curve(tiny):
+    root, run_dir = tiny
+    out = run_script("policy_accuracy.py", run_dir, root, "--split", "train", "--batches", "1", "--batch-size", "4",
+                     "--horizon", "6", "--shuffle-goals", "--hide-observed", "2")
+    assert out.returncode == 0, out.stderr
+    assert "policy head argmax" in out.stdout and "inference rule (A^beta, argmax Q)" in out.stdout
+    assert "each sample given another sample's goal" in out.stdout and "(W = 2)" in out.stdout
+    # one batch of 4 samples of 6 steps: 24 scored steps in each confusion table
+    assert "(24 steps)" in out.stdout
+    stop_row = [line for line in out.stdout.splitlines() if line.startswith("| p(stop) |")]
+    assert len(stop_row) == 1 and stop_row[0].count("|") == 6 + 2
+
+
+@pytest.mark.parametrize("args, message", [
+    (["--hide-observed", "-1"], "--hide-observed must be >= 0"),
+    (["--shuffle-goals", "--batch-size", "1"], "--shuffle-goals needs --batch-size >= 2"),
+])
+def test_policy_accuracy_rejects_bad_arguments(tiny, args, message):
+    root, run_dir = tiny
+    out = run_script("policy_accuracy.py", run_dir, root, *args)
+    assert out.returncode != 0 and message in out.stderr
+
+
+def test_goal_information_names_a_split_without_scenes(tiny):
+    root, _ = tiny
+    out = run_script("goal_information.py", root, "--family", "tiny", "--test-split", "unseen_room")
+    assert out.returncode != 0
+    assert "no tiny scenes in split 'unseen_room'" in out.stderr
+    out = run_script("goal_information.py", root, "--goal-steps", "2-5")
+    assert out.returncode != 0 and "goal steps must look like 1-K" in out.stderr
