@@ -120,3 +120,13 @@ def make_tiny_dataset(
         write_json(d / "meta.json", {"format_version": FORMAT_VERSION, "scene_id": scene_id, "family": family,
                                      "split": split, "num_frames": n, "objects": []})
     return root
+
+
+def make_tiny_run(tmp_path_factory, extra: str = "") -> tuple[Path, Path]:
+    """A 2-scene tiny dataset and a run trained on it for 2 updates (``extra``: more overrides)."""
+    from nolo.training import train
+
+    root = make_tiny_dataset(tmp_path_factory.mktemp("tiny") / "data", n_scenes=2, num_frames=48)
+    run_dir = tmp_path_factory.mktemp("run") / "r"
+    train("cpu", root, run_dir, f"{TINY_OVERRIDES} train.steps=2 {extra}".strip())
+    return root, run_dir

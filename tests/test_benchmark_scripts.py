@@ -9,9 +9,7 @@ import pytest
 import torch
 
 sys.path.insert(0, str(Path(__file__).parent))
-from conftest_training import TINY_OVERRIDES, make_tiny_dataset  # noqa: E402
-
-from nolo.training import train  # noqa: E402
+from conftest_training import make_tiny_run  # noqa: E402
 
 BENCH = Path(__file__).parent.parent / "benchmarks"
 torch.set_num_threads(1)
@@ -23,10 +21,7 @@ def run_script(name, *args):
 
 @pytest.fixture(scope="module")
 def tiny(tmp_path_factory):
-    root = make_tiny_dataset(tmp_path_factory.mktemp("tiny") / "data", n_scenes=2, num_frames=48)
-    run_dir = tmp_path_factory.mktemp("run") / "r"
-    train("cpu", root, run_dir, TINY_OVERRIDES + " train.steps=2")
-    return root, run_dir
+    return make_tiny_run(tmp_path_factory)
 
 
 def test_label_accuracy_counts_every_pair(tiny):

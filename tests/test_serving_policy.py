@@ -9,7 +9,7 @@ import pytest
 import torch
 
 sys.path.insert(0, str(Path(__file__).parent))
-from conftest_training import TINY_OVERRIDES, make_tiny_dataset  # noqa: E402
+from conftest_training import TINY_OVERRIDES, make_tiny_run  # noqa: E402
 
 from nolo.actions import Action, from_semantic  # noqa: E402
 from nolo.data.dataset import Dataset  # noqa: E402
@@ -21,10 +21,7 @@ torch.set_num_threads(1)
 
 @pytest.fixture(scope="module")
 def run(tmp_path_factory):
-    root = make_tiny_dataset(tmp_path_factory.mktemp("tiny") / "data", n_scenes=2, num_frames=48)
-    run_dir = tmp_path_factory.mktemp("run") / "r"
-    train("cpu", root, run_dir, TINY_OVERRIDES + " train.labels=ground_truth train.steps=2")
-    return root, run_dir
+    return make_tiny_run(tmp_path_factory, "train.labels=ground_truth")
 
 
 def counting(policy, name):
