@@ -141,6 +141,7 @@ def test_stop_threshold_defaults_to_the_runs_own(run):
     assert NoloPolicy(run_dir).stop_threshold == 1.0 and NoloPolicy(run_dir, stop_threshold=0.3).stop_threshold == 0.3
     assert default_stop_threshold(make_config("cpu", "train.horizon_min=2")) == 0.5
     assert default_stop_threshold(make_config("cpu")) == 1.0
+    assert default_stop_threshold(make_config("cpu", "model.termination_from=view")) == 0.5
     # evaluating it under the Habitat rule (success needs a STOP) says so
     from nolo.evaluation.api import _warn_policies_that_never_stop
 

@@ -19,6 +19,7 @@ from nolo.training.data import (  # noqa: E402
     TrainingData,
     context_without_observed,
     dedup_indices,
+    far_context_tokens,
     moving_frames,
     select_context,
 )
@@ -150,6 +151,34 @@ def test_negative_goals_are_far_frames_never_reached(tiny_root, tmp_path):
         make_config("cpu", tiny("train.negative_goals=1.0"))
     result = train("cpu", tiny_root, tmp_path / "run", tiny("train.negative_goals=0.5 train.steps=2"))
     assert result["step"] == 2 and np.isfinite(result["history"][-1]["total"])
+
+
+def test_a_view_termination_head_reads_only_goal_and_view_and_gets_far_negatives(tiny_root, tmp_path):
+    extra = "model.termination_from=view train.termination_negatives=3 train.steps=3"
+    cfg = make_config("cpu", tiny(extra))
+    batch = Sampler(TrainingData(cfg, tiny_root, log=lambda m: None), cfg, seed=0).sample(16)
+    rows, tokens, weight = far_context_tokens(batch, cfg.train.horizon, 3)
+    assert rows.tolist() == [b for b in range(16) for _ in range(3)]
+    frame = batch["ctx_index"][batch["group"][rows], tokens]
+    far = (frame - batch["goal_index"][rows]).abs() > cfg.train.horizon
+    assert batch["ctx_mask"][batch["group"][rows], tokens].all()
+    assert torch.equal(far.float() * weight, weight) and weight.sum() > 0  # every weighted pair is far
+
+    from nolo.training.trainer import build_model
+
+    model = build_model(cfg, pretrained=False).eval()
+    state = torch.randn(2, cfg.model.hidden)
+    view, goal = torch.randn(2, cfg.model.visual_dim), torch.randn(2, cfg.model.goal_dim)
+    # no step count can leak in: the recurrent state does not change the stop logits
+    assert torch.equal(model.termination(state, view, goal), model.termination(-state, view, goal))
+    assert not torch.equal(model.termination(state, view, goal), model.termination(state, -view, goal))
+
+    result = train("cpu", tiny_root, tmp_path / "run", tiny(extra))
+    assert result["step"] == 3 and all(np.isfinite(h["termination_far"]) for h in result["history"])
+    with pytest.raises(ValueError, match="termination_from"):
+        make_config("cpu", tiny("model.termination_from=goal"))
+    with pytest.raises(ValueError, match="view termination head"):
+        make_config("cpu", tiny("train.termination_negatives=2"))
 
 
 def test_short_run_learns_and_writes_its_artifacts(tiny_root, tmp_path):

@@ -24,6 +24,7 @@ Each step t (``step``), with fixed e^c:
     cand_att = softmax(logits) . X[1:]
     h_{t+1}  = LN(Linear(concat(tanh(Linear(X[0])), LN(ctx_att * cand_att))))
     Q_t      = MLP(h_{t+1})        termination_t = Linear(h_{t+1})   (2 logits)
+                                   (or MLP(e^g, e^s_t) with model.termination_from="view")
 
 This is the Recurrent-VLN-BERT recipe the authors followed: the context is never updated
 after initialisation, so its per-layer keys and values are computed once (``ContextMemory``)
@@ -35,6 +36,8 @@ Differences from the authors' network, on purpose:
 - The context can be shortened (``context_length`` / ``context_select``) so it trains on a CPU.
 - The temporal utility head is an MLP with spectral norm, as in the authors' code (the paper
   mentions 1-D self-attention too).
+- An optional termination head that sees only the goal and the current view
+  (``termination_from="view"``), so it cannot learn to count steps.
 - An optional retrieval cue (``context_cue``, off by default): each step is told what the video
   did at the frames most like the observation and the goal (``retrieval_cue``).
 """
@@ -60,6 +63,7 @@ ACTION_VOCAB = NUM_SEMANTIC_ACTIONS + 1
 
 CONTEXT_SELECT = ("all", "uniform", "dedup")
 VISUAL_MODES = ("frozen", "finetune")
+TERMINATION_FROM = ("state", "view")
 # retrieval cue (model.context_cue): action at the observation's match, actions on the way to the
 # goal's match (ACTION_VOCAB each), goal ahead/behind, best observation and goal similarity
 CUE_DIM = 2 * ACTION_VOCAB + 3
@@ -105,6 +109,12 @@ class VNBertConfig:
     observation, the actions the video took from there to the frame most like the goal, whether
     the goal comes later in the video, and how good both matches are. Needs the context
     (``use_context``) and goal features from the frame encoder (frozen mode, same encoder)."""
+    termination_from: str = "state"
+    """What the termination head reads. "state": the recurrent state h_{t+1}, as the paper
+    (delta(d_t | g, o_t, T) through the state). Trained on hindsight samples whose goal always
+    comes the same number of steps after h_0, that head can count steps instead of recognising
+    the goal. "view": only the goal e^g and the current view e^s_t (a small matching MLP), which
+    cannot count; pair it with ``train.termination_negatives``."""
     context_length: int = 900
     """Context tokens kept per video (also the size of the positional table). Videos that are
     shorter are padded and masked."""
@@ -191,6 +201,8 @@ class VNBertConfig:
             raise ValueError(f"model.n_sa_layers must be >= 0, got {self.n_sa_layers}")
         if not 0.0 <= self.dropout < 1.0 or not 0.0 <= self.q_dropout < 1.0:
             raise ValueError("model.dropout and model.q_dropout must be in [0, 1)")
+        if self.termination_from not in TERMINATION_FROM:
+            raise ValueError(f"model.termination_from must be one of {TERMINATION_FROM}, got {self.termination_from!r}")
         if self.context_cue and not self.use_context:
             raise ValueError("model.context_cue needs the context video (model.use_context=true)")
         if self.context_cue and (
@@ -335,6 +347,23 @@ class UtilityHead(nn.Module):
         return self.net(e).squeeze(-1)
 
 
+class ViewTermination(nn.Module):
+    """Termination logits from the goal and the current view alone (``termination_from="view"``):
+    MLP(concat(g, v, g * v)) with g = Linear(LN(e^g)), v = e^s_t. No recurrent state goes in, so
+    the head has no step count to fall back on; the product term makes "view matches goal" easy
+    to express."""
+
+    def __init__(self, goal_dim: int, visual_dim: int, hidden: int):
+        super().__init__()
+        self.goal_proj = nn.Sequential(nn.LayerNorm(goal_dim), nn.Linear(goal_dim, visual_dim))
+        self.mlp = nn.Sequential(nn.Linear(3 * visual_dim, hidden), nn.ReLU(), nn.Linear(hidden, 2))
+
+    def forward(self, goal: Tensor, view: Tensor) -> Tensor:
+        """goal (..., goal_dim) raw goal features, view (..., visual_dim) e^s; returns (..., 2)."""
+        g = self.goal_proj(goal)
+        return self.mlp(torch.cat([g, view, g * view], -1))
+
+
 @dataclass
 class ContextMemory:
     """The encoded context of a batch of videos: fixed during an episode."""
@@ -410,7 +439,10 @@ class VNBert(nn.Module):
         )
         # Polyak-averaged copy of the Q head, the BCQ target network (authors: only the Q head).
         self.q_target = copy.deepcopy(self.q_head).requires_grad_(False)
-        self.termination_head = nn.Linear(H, 2)
+        if cfg.termination_from == "view":
+            self.termination_head = ViewTermination(cfg.goal_dim, cfg.visual_dim, cfg.q_hidden)
+        else:
+            self.termination_head = nn.Linear(H, 2)
         if cfg.context_cue:
             # softmax temperature of the frame matching, learned (log-parametrised, starts at 0.05)
             self.cue_log_temperature = nn.Parameter(torch.tensor(math.log(0.05)))
@@ -539,7 +571,14 @@ class VNBert(nn.Module):
         pooled = torch.tanh(self.state_pool(x[:, 0]))
         # element-wise-product fusion (the red circle of the paper's figure 2), then Linear + LN
         new_state = self.state_proj(torch.cat([pooled, self.fusion_ln(ctx_att * cand_att)], -1))
-        return StepOutput(logits, new_state, self.q_head(new_state), self.termination_head(new_state))
+        return StepOutput(logits, new_state, self.q_head(new_state), self.termination(new_state, obs_visual, goal_raw))
+
+    def termination(self, state: Tensor, obs_visual: Tensor, goal: Tensor) -> Tensor:
+        """Eq. (2)'s delta: stop logits (..., 2) from h_{t+1} ("state") or from the raw goal
+        features and e^s_t ("view", ``model.termination_from``)."""
+        if self.cfg.termination_from == "view":
+            return self.termination_head(goal, obs_visual)
+        return self.termination_head(state)
 
     def unroll(self, memory: ContextMemory, obs_visual: Tensor, goal: Tensor, valid: Tensor | None = None) -> dict[str, Tensor]:
         """Run ``step`` over obs_visual (B, T, visual_dim) from h_0; full backprop through time.

@@ -15,7 +15,8 @@ semantic action runs for its repeat count; STOP as soon as the termination head'
 probability exceeds `stop_threshold`. Frames of any resolution are resized to the model's.
 
 `stop_threshold=None` (the default) lets the run decide: 0.5 when it was trained on samples
-of random length (`train.horizon_min`), never (1.0) when every sample had the same length.
+of random length (`train.horizon_min`) or its termination head sees only the goal and the view
+(`model.termination_from=view`), never (1.0) when a state head saw one sample length.
 Then each sample reaches its goal the same number of steps after the recurrent state starts,
 and the termination head learns to count steps instead of recognising the goal (measured:
 trained with `train.horizon=5` it fires on the 5th step whatever the goal). Under the paper's
@@ -50,9 +51,12 @@ CONTEXT_CACHE_SIZE = 4
 
 
 def default_stop_threshold(cfg) -> float:
-    """A run's own STOP threshold: 0.5 if it learned from samples of random length, else never
-    (1.0): with one fixed sample length its termination head counts steps (module docstring)."""
-    return 0.5 if cfg.train.horizon_min is not None else 1.0
+    """A run's own STOP threshold: 0.5 if it learned from samples of random length or its
+    termination head reads only the goal and the view, else never (1.0): with one fixed sample
+    length a state termination head counts steps (module docstring)."""
+    if cfg.model.termination_from == "view" or cfg.train.horizon_min is not None:
+        return 0.5
+    return 1.0
 
 
 def load_image(image) -> np.ndarray:

@@ -50,6 +50,11 @@ class TrainConfig:
     sample's return is gamma^(steps left) whatever the goal, and Q need not look at the goal
     (measured: giving every hindsight sample another sample's goal leaves the actions as right
     as before)."""
+    termination_negatives: int = 0
+    """Extra "do not stop" pairs per sample for a view termination head
+    (``model.termination_from="view"``): the sample's goal against this many context frames
+    more than ``horizon`` frames away from it. Without them the head only sees views a few steps
+    short of the goal as negatives, never the rest of the house."""
     labels: str = "dis"
     """Label source read through SceneRecord.labels: a pseudo-label name ("dis", "matching", ...)
     or "ground_truth" for the oracle-action upper bound."""
@@ -153,6 +158,8 @@ class TrainConfig:
             raise ValueError(f"train.horizon_min must be in [1, train.horizon={self.horizon}], got {self.horizon_min}")
         if self.batch_size % self.scenes_per_batch:
             raise ValueError(f"train.batch_size ({self.batch_size}) must be a multiple of train.scenes_per_batch ({self.scenes_per_batch})")
+        if self.termination_negatives < 0:
+            raise ValueError(f"train.termination_negatives must be >= 0, got {self.termination_negatives}")
         if not 0 <= self.negative_goals < 1:
             raise ValueError(f"train.negative_goals must be in [0, 1), got {self.negative_goals}")
         if not 0 <= self.token_drop < 1:
@@ -189,6 +196,8 @@ class Config:
     def validate(self) -> None:
         self.model.validate()
         self.train.validate()
+        if self.train.termination_negatives and self.model.termination_from != "view":
+            raise ValueError("train.termination_negatives needs a view termination head (model.termination_from=view)")
 
 
 def _from_fields(cls, values: dict[str, Any], section: str):

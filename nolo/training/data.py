@@ -103,6 +103,21 @@ def context_without_observed(batch: dict[str, Tensor], horizon: int, before: int
     return torch.where(empty[:, None], batch["ctx_mask"][group], mask)
 
 
+def far_context_tokens(batch: dict[str, Tensor], gap: int, k: int) -> tuple[Tensor, Tensor, Tensor]:
+    """For each sample, ``k`` context tokens (drawn with replacement) of frames more than ``gap``
+    frames from its goal frame: the "not there yet" views of ``train.termination_negatives``.
+    Returns (B*k,) sample ids, (B*k,) token positions in the sample's context and (B*k,) weights
+    (0 for a sample whose context has no frame that far)."""
+    group, goal = batch["group"], batch["goal_index"][:, None]
+    frame = batch["ctx_index"][group]  # (B, L)
+    far = batch["ctx_mask"][group] & ((frame - goal).abs() > gap)
+    has = far.any(1)
+    pick = torch.where(has[:, None], far, batch["ctx_mask"][group]).float()
+    tokens = torch.multinomial(pick, k, replacement=True).reshape(-1)
+    rows = torch.arange(group.shape[0], device=group.device).repeat_interleave(k)
+    return rows, tokens, has.float().repeat_interleave(k)
+
+
 def batch_memory(model: VNBert, batch: dict[str, Tensor], ctx_e: Tensor, horizon: int, hide_observed: int | None) -> ContextMemory:
     """The encoded context of every sample (B rows): each video encoded once and shared by its
     samples, or with ``hide_observed`` one encoding per sample without the frames it observes."""

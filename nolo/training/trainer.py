@@ -36,9 +36,9 @@ from nolo.training.checkpoint import (
     write_config,
 )
 from nolo.training.config import Config, make_config
-from nolo.training.data import Sampler, TrainingData, batch_memory
+from nolo.training.data import Sampler, TrainingData, batch_memory, far_context_tokens
 
-LOSS_NAMES = ("action", "termination", "q", "logit_reg", "temporal", "total")
+LOSS_NAMES = ("action", "termination", "termination_far", "q", "logit_reg", "temporal", "total")
 
 
 def build_model(cfg: Config, pretrained: bool = True) -> VNBert:
@@ -98,6 +98,11 @@ def compute_losses(model: VNBert, batch: dict[str, Tensor], cfg: Config, augment
         weight = step_weight if weight is None else weight * step_weight
     parts["action"] = L.action_loss(logits, actions, weight)
     parts["termination"] = L.termination_loss(term, done, step_weight)
+    if t.termination_negatives:
+        # the goal against far views of the same video: eq. (2)'s L_d with d = 0 off the trajectory's end
+        rows, tokens, far_weight = far_context_tokens(batch, t.horizon, t.termination_negatives)
+        far_logits = model.termination_head(batch["goal"][rows], ctx_e[batch["group"][rows], tokens]).float()
+        parts["termination_far"] = L.termination_loss(far_logits, torch.zeros_like(far_weight), far_weight)
     parts["logit_reg"] = L.logit_regularisation(logits, 1.0, step_weight)
     if not t.bc_only:
         with torch.no_grad():
@@ -111,7 +116,8 @@ def compute_losses(model: VNBert, batch: dict[str, Tensor], cfg: Config, augment
         rows, pos = L.sample_frame_pairs(batch["ctx_len"], t.temporal_pairs)
         u = model.utility_head(ctx_e).float()  # (G, L)
         parts["temporal"] = L.temporal_coherence_loss(u[rows, pos[:, 1]], u[rows, pos[:, 0]])
-    weights = {"action": t.action_weight, "termination": t.termination_weight, "logit_reg": t.logit_reg_weight,
+    weights = {"action": t.action_weight, "termination": t.termination_weight,
+               "termination_far": t.termination_weight, "logit_reg": t.logit_reg_weight,
                "q": t.q_weight, "temporal": t.temporal_weight}
     total = sum(weights[k] * v for k, v in parts.items())
     parts["total"] = total
