@@ -2,6 +2,7 @@
 parallel workers, and the topological baseline."""
 
 import json
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -191,6 +192,44 @@ def test_topological_policy_follows_the_context(tiny_ds):
     assert loops.loop_closures > 0 and np.isfinite(loops.cost_to_goal[0])
     with pytest.raises(ValueError, match="N-1"):
         TopologicalPolicy().reset(frames, frames[0], actions[:-3])
+
+
+def test_topological_policy_with_encoder_descriptors(tiny_ds):
+    from nolo.evaluation.baselines import FrameDescriptor, TopologicalPolicy
+
+    scene = Dataset(tiny_ds).scenes()[0]
+    frames, actions = scene.frames(), scene.actions
+    describe = FrameDescriptor("random", image_size=32)
+    feats = describe.fit(frames)
+    assert feats.shape[0] == len(frames) and np.allclose(np.linalg.norm(feats, axis=1), 1, atol=1e-4)
+    assert np.allclose(describe.mean, describe._raw(frames).mean(0))  # centred on the context
+    t = next(t for t in range(20, 100) if feats[t] @ feats[t + 1] < 0.99 and np.sort(feats @ feats[t + 1])[-2] < 0.99)
+    pol = TopologicalPolicy(loop_min_gap=len(frames), descriptor="random")
+    pol.reset(frames, frames[t + 1], actions)
+    assert pol.goal_node == t + 1  # the goal image is its own frame of the video
+    assert pol.act(frames[t]) == actions[t]
+    with pytest.raises(ValueError, match="descriptor must be"):
+        TopologicalPolicy(descriptor="sift")
+
+
+def test_goal_localisation_script_scores_matches_against_the_ground_truth(tiny_ds):
+    import subprocess
+    import sys
+
+    script = Path(__file__).parent.parent / "benchmarks" / "goal_localisation.py"
+    run = lambda *a: subprocess.run([sys.executable, str(script), str(tiny_ds), "--split", "train", *a],  # noqa: E731
+                                    capture_output=True, text=True, timeout=300)
+    out = run("--descriptor", "thumbnail", "random")
+    assert out.returncode == 0, out.stderr
+    ceiling = float(out.stdout.split("in some context frame: ")[1].split(" %")[0])
+    rows = [line.split("|")[1:-1] for line in out.stdout.splitlines() if line.startswith("| thumbnail") or line.startswith("| random")]
+    assert len(rows) == 2
+    for row in rows:
+        region, in_view, near = map(float, row[1:])
+        # a matched frame in the success region is a context frame in it, and shows the object
+        assert 0 <= region <= min(ceiling, in_view) and 0 <= near <= 100
+    bad = run("--descriptor", "sift")
+    assert bad.returncode != 0 and "descriptor must be" in bad.stderr
 
 
 def test_a_simulator_with_other_settings_is_refused(tiny_ds, tmp_path):

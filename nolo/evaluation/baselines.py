@@ -8,6 +8,13 @@ Nodes are the context frames. Edges:
 * visual loop closures: frames far apart in time whose downsampled grey images correlate
   above `loop_threshold` are the same place (no action, both ways, cost `loop_cost`).
 
+Frames are compared by a descriptor: ``descriptor="thumbnail"`` (default) is a 24 x 24 grey
+thumbnail, zero-mean and unit-norm, so a dot product is a correlation; an encoder name of
+nolo.model.encoders (e.g. "efficientnet_lite0", its offline pretrained weights or
+``descriptor_weights``) uses its pooled features instead, centred on the context video's mean
+feature and unit-norm (raw CNN features of any two frames of a house are alike; centring
+keeps what tells places apart).
+
 At reset the goal node is the context frame most like the goal image and a single Dijkstra
 on the reversed graph (scipy.sparse.csgraph) gives every node's cost to reach it. Each step
 the observation is localised (the most similar frame; the node the last edge led to is kept
@@ -46,15 +53,60 @@ def frame_features(frames: np.ndarray, size: int = 24) -> np.ndarray:
     return out
 
 
+class FrameDescriptor:
+    """Unit-norm frame descriptors for place matching: grey thumbnails, or a frozen encoder's
+    features centred on a reference set (``fit``: the context video)."""
+
+    def __init__(self, kind: str = "thumbnail", weights: str | None = None, thumb_size: int = 24, image_size: int = 128):
+        from nolo.model.encoders import ENCODERS
+
+        if kind != "thumbnail" and kind not in ENCODERS:
+            raise ValueError(f"descriptor must be 'thumbnail' or an encoder ({', '.join(ENCODERS)}), got {kind!r}")
+        self.kind, self.weights = kind, weights
+        self.thumb_size, self.image_size = int(thumb_size), int(image_size)
+        self.encoder = None
+        self.mean = None
+
+    def _raw(self, frames: np.ndarray) -> np.ndarray:
+        if self.kind == "thumbnail":
+            return frame_features(frames, self.thumb_size)
+        from nolo.model.encoders import build_goal_encoder, encode_frames, resize_frames
+
+        if self.encoder is None:
+            self.encoder = build_goal_encoder(self.kind, self.weights)
+        frames = np.asarray(frames)
+        if frames.ndim == 3:
+            frames = frames[None]
+        return encode_frames(self.encoder, resize_frames(frames, self.image_size)).numpy()
+
+    def fit(self, frames: np.ndarray) -> np.ndarray:
+        """Descriptors of the reference frames; encoder features also set the centring mean."""
+        raw = self._raw(frames)
+        if self.kind != "thumbnail":
+            self.mean = raw.mean(0)
+        return self._finish(raw)
+
+    def __call__(self, frames: np.ndarray) -> np.ndarray:
+        return self._finish(self._raw(frames))
+
+    def _finish(self, raw: np.ndarray) -> np.ndarray:
+        if self.kind == "thumbnail":
+            return raw
+        x = raw - self.mean if self.mean is not None else raw
+        return (x / np.maximum(np.linalg.norm(x, axis=-1, keepdims=True), 1e-6)).astype(np.float32)
+
+
 class TopologicalPolicy:
     name = "topological"
     needs_labels = True
 
     def __init__(self, seed: int = 0, thumb_size: int = 24, loop_threshold: float = 0.92, loop_min_gap: int = 15,
                  loop_cost: float = 0.5, same_threshold: float = 0.995, hysteresis: float = 0.05,
-                 stop_at_goal: bool = True, label_backend: str = "dis"):
+                 stop_at_goal: bool = True, label_backend: str = "dis", descriptor: str = "thumbnail",
+                 descriptor_weights: str | None = None):
         if not 0.0 < loop_threshold <= 1.0:
             raise ValueError(f"loop_threshold must be in (0, 1], got {loop_threshold}")
+        self.describe = FrameDescriptor(descriptor, descriptor_weights, thumb_size)
         self.seed = int(seed)
         self.thumb_size = int(thumb_size)
         self.loop_threshold, self.loop_min_gap, self.loop_cost = float(loop_threshold), int(loop_min_gap), float(loop_cost)
@@ -68,7 +120,7 @@ class TopologicalPolicy:
     # ------------------------------------------------------------------ graph
     def build_graph(self, frames: np.ndarray, actions: np.ndarray) -> None:
         """Nodes, action edges and loop closures of a context video (kept across resets)."""
-        feats = frame_features(frames, self.thumb_size)
+        feats = self.describe.fit(frames)
         n = len(feats)
         actions = np.asarray(actions, dtype=np.int64)
         if actions.shape != (n - 1,):
@@ -114,7 +166,7 @@ class TopologicalPolicy:
                 context_actions = label_video(frames, backend=self.label_backend).actions
             self.build_graph(frames, context_actions)
             self._graph_key = key
-        g = frame_features(goal, self.thumb_size)[0]
+        g = self.describe(goal)[0]
         self.goal_node = int(np.argmax(self.features @ g))
         # cost-to-goal of every node: one Dijkstra from the goal on the reversed graph
         rev = coo_matrix((self.edges_cost, (self.edges_dst, self.edges_src)), shape=(self.n, self.n)).tocsr()
@@ -139,7 +191,7 @@ class TopologicalPolicy:
     def act(self, observation) -> int:
         if self.features is None or not hasattr(self, "cost_to_goal"):
             raise ValueError("call reset(context_frames, goal_image, context_actions) before act()")
-        f = frame_features(observation, self.thumb_size)[0]
+        f = self.describe(np.asarray(observation))[0]
         blocked = (self.last_action == Action.MOVE_FORWARD and self.last_feature is not None
                    and float(f @ self.last_feature) >= self.same_threshold)
         self.last_feature = f
