@@ -232,6 +232,29 @@ def test_goal_localisation_script_scores_matches_against_the_ground_truth(tiny_d
     assert bad.returncode != 0 and "descriptor must be" in bad.stderr
 
 
+def test_stop_detection_script_scores_a_view_head(tiny_ds, tmp_path):
+    import subprocess
+    import sys
+
+    sys.path.insert(0, str(Path(__file__).parent))
+    from conftest_training import TINY_OVERRIDES
+
+    from nolo.training import train
+
+    extra = " train.labels=ground_truth train.steps=2 train.family=apartments"
+    train("cpu", tiny_ds, tmp_path / "view", TINY_OVERRIDES + extra + " model.termination_from=view")
+    train("cpu", tiny_ds, tmp_path / "state", TINY_OVERRIDES + extra)
+    script = Path(__file__).parent.parent / "benchmarks" / "stop_detection.py"
+    run = lambda name: subprocess.run([sys.executable, str(script), str(tmp_path / name), str(tiny_ds), "--split", "train"],  # noqa: E731
+                                      capture_output=True, text=True, timeout=300)
+    out = run("view")
+    assert out.returncode == 0, out.stderr
+    assert "termination head" in out.stdout and "centred cosine" in out.stdout
+    assert out.stdout.count("| 0.5 |") == 2  # a threshold row in each table
+    bad = run("state")
+    assert bad.returncode != 0 and "model.termination_from=state" in bad.stderr
+
+
 def test_a_simulator_with_other_settings_is_refused(tiny_ds, tmp_path):
     from types import SimpleNamespace
 
