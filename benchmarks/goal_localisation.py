@@ -1,7 +1,7 @@
 """Can a goal image be found in the context video? A probe of the data, before any policy.
 
     .venv/bin/python benchmarks/goal_localisation.py DATASET [--family apartments] [--split unseen_room]
-        [--descriptor thumbnail efficientnet_lite0] [--max-scenes N]
+        [--descriptor thumbnail efficientnet_lite0] [--image-size 128] [--max-scenes N]
 
 A policy that uses the context video must, one way or another, tell where in the video the
 goal object was seen. This script asks how often the plainest version of that works: each
@@ -62,12 +62,13 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--split", default="unseen_room")
     ap.add_argument("--descriptor", nargs="+", default=["thumbnail", "efficientnet_lite0"],
                     help="'thumbnail' and/or encoder names of nolo.model.encoders")
+    ap.add_argument("--image-size", type=int, default=128, help="side, pixels, frames are resized to for an encoder (cpu preset: 128)")
     ap.add_argument("--max-scenes", type=int, default=None)
     args = ap.parse_args(argv)
     if not Path(args.dataset).is_dir():
         ap.error(f"dataset folder not found: {args.dataset}")
     try:
-        descriptors = {d: FrameDescriptor(d) for d in args.descriptor}
+        descriptors = {d: FrameDescriptor(d, image_size=args.image_size) for d in args.descriptor}
     except ValueError as exc:
         ap.error(str(exc))
     scenes = Dataset(args.dataset).scenes(family=args.family, split=args.split)[: args.max_scenes]

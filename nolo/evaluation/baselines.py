@@ -103,10 +103,16 @@ class TopologicalPolicy:
     def __init__(self, seed: int = 0, thumb_size: int = 24, loop_threshold: float = 0.92, loop_min_gap: int = 15,
                  loop_cost: float = 0.5, same_threshold: float = 0.995, hysteresis: float = 0.05,
                  stop_at_goal: bool = True, label_backend: str = "dis", descriptor: str = "thumbnail",
-                 descriptor_weights: str | None = None):
+                 descriptor_weights: str | None = None, num_threads: int | None = 1):
         if not 0.0 < loop_threshold <= 1.0:
             raise ValueError(f"loop_threshold must be in (0, 1], got {loop_threshold}")
         self.describe = FrameDescriptor(descriptor, descriptor_weights, thumb_size)
+        if descriptor != "thumbnail" and num_threads:
+            # as NoloPolicy: evaluation workers share the cores; measured 270 ms a step with
+            # torch's default 2 threads next to another process, 43 ms with one
+            import torch
+
+            torch.set_num_threads(int(num_threads))
         self.seed = int(seed)
         self.thumb_size = int(thumb_size)
         self.loop_threshold, self.loop_min_gap, self.loop_cost = float(loop_threshold), int(loop_min_gap), float(loop_cost)
