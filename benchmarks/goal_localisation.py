@@ -32,8 +32,6 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from nolo.data.dataset import Dataset  # noqa: E402
 from nolo.evaluation.baselines import FrameDescriptor  # noqa: E402
 
-VISIBLE_FRACTION = 0.001  # the simulator's success rule: >= 0.1 % of the pixels ...
-SUCCESS_DISTANCE = 1.0  # ... and within 1 m
 NEAR = 1.5  # m, "near" for a matched pose
 
 
@@ -41,11 +39,9 @@ def score_scene(scene, descriptors: dict[str, FrameDescriptor]) -> dict[str, np.
     """Per goal image of one scene: (goals, 3) bools [success region, in view, near] per
     descriptor, and under "ceiling" whether any context frame is in the success region."""
     frames = scene.frames()
-    column = {o["id"]: i for i, o in enumerate(scene.objects)}
-    visible = scene.visible_pixels >= VISIBLE_FRACTION * frames.shape[1] * frames.shape[2]
-    in_region = visible & (scene.distances <= SUCCESS_DISTANCE)
+    visible, in_region = scene.visible(), scene.success_region()
     goals = scene.goals
-    cols = np.array([column[g.object_id] for g in goals])
+    cols = np.array([scene.object_column(g.object_id) for g in goals])
     images = np.stack([scene.goal_image(g) for g in goals])
     out = {"ceiling": in_region[:, cols].any(0)}
     for name, describe in descriptors.items():
@@ -67,6 +63,10 @@ def main(argv: list[str] | None = None) -> int:
     args = ap.parse_args(argv)
     if not Path(args.dataset).is_dir():
         ap.error(f"dataset folder not found: {args.dataset}")
+    if args.image_size < 16:
+        ap.error(f"--image-size must be >= 16 pixels, got {args.image_size}")
+    if args.max_scenes is not None and args.max_scenes < 1:
+        ap.error(f"--max-scenes must be >= 1, got {args.max_scenes}")
     try:
         descriptors = {d: FrameDescriptor(d, image_size=args.image_size) for d in args.descriptor}
     except ValueError as exc:

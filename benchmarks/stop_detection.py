@@ -33,8 +33,6 @@ from nolo.data.dataset import Dataset  # noqa: E402
 from nolo.model.encoders import build_goal_encoder, encode_frames, resize_frames  # noqa: E402
 from nolo.training.trainer import load_policy  # noqa: E402
 
-VISIBLE_FRACTION, SUCCESS_DISTANCE = 0.001, 1.0  # the simulator's success region
-
 
 def roc_auc(positive: np.ndarray, score: np.ndarray) -> float:
     """Probability that a random positive scores above a random negative (ties count half)."""
@@ -69,14 +67,12 @@ def score_scenes(model, cfg, scenes) -> tuple[np.ndarray, np.ndarray, np.ndarray
         view = model.embed_frames(raw)
         mean = raw.mean(0)
         unit = F.normalize(raw - mean, dim=-1)
-        column = {o["id"]: j for j, o in enumerate(scene.objects)}
-        visible = scene.visible_pixels >= VISIBLE_FRACTION * frames.shape[1] * frames.shape[2]
-        region = visible & (scene.distances <= SUCCESS_DISTANCE)
+        region = scene.success_region()
         images = np.stack([scene.goal_image(g) for g in scene.goals])
         goals = encode_frames(goal_encoder, resize_frames(images, m.image_size))
         goals_visual = goals if same else encode_frames(visual, resize_frames(images, m.image_size))
         for g, feat, feat_v in zip(scene.goals, goals, goals_visual, strict=True):
-            inside.append(region[:, column[g.object_id]])
+            inside.append(region[:, scene.object_column(g.object_id)])
             prob.append(model.termination(None, view, feat.expand(len(view), -1)).softmax(-1)[:, 1].numpy())
             cosine.append((unit @ F.normalize(feat_v - mean, dim=0)).numpy())
         print(f"[{i + 1}/{len(scenes)}] {scene.scene_id}", file=sys.stderr)
@@ -91,6 +87,10 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--split", default="unseen_room")
     ap.add_argument("--max-scenes", type=int, default=None)
     args = ap.parse_args(argv)
+    if not Path(args.dataset).is_dir():
+        ap.error(f"dataset folder not found: {args.dataset}")
+    if args.max_scenes is not None and args.max_scenes < 1:
+        ap.error(f"--max-scenes must be >= 1, got {args.max_scenes}")
     torch.set_num_threads(1)
     try:
         model, cfg = load_policy(args.run_dir)

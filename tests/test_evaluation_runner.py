@@ -212,6 +212,19 @@ def test_topological_policy_with_encoder_descriptors(tiny_ds):
         TopologicalPolicy(descriptor="sift")
 
 
+def test_success_region_follows_the_recorded_simulator_rule(tiny_ds):
+    scene = Dataset(tiny_ds).scenes()[0]
+    cfg = scene.simulator_config
+    assert cfg.resolution == scene.meta["resolution"] and cfg.success_distance == 1.0
+    region = scene.success_region()
+    assert region.shape == scene.distances.shape and region.any()
+    assert np.array_equal(region, (scene.visible_pixels >= cfg.min_visible_pixels) & (scene.distances <= 1.0))
+    goal = scene.goals[0]
+    assert scene.objects[scene.object_column(goal.object_id)]["id"] == goal.object_id
+    with pytest.raises(ValueError, match="has no object 999"):
+        scene.object_column(999)
+
+
 def test_goal_localisation_script_scores_matches_against_the_ground_truth(tiny_ds):
     import subprocess
     import sys
@@ -230,6 +243,8 @@ def test_goal_localisation_script_scores_matches_against_the_ground_truth(tiny_d
         assert 0 <= region <= min(ceiling, in_view) and 0 <= near <= 100
     bad = run("--descriptor", "sift")
     assert bad.returncode != 0 and "descriptor must be" in bad.stderr
+    bad = run("--image-size", "0")
+    assert bad.returncode != 0 and "--image-size must be >= 16" in bad.stderr
 
 
 def test_stop_detection_script_scores_a_view_head(tiny_ds, tmp_path):

@@ -208,6 +208,33 @@ class SceneRecord:
         return self._trajectory["distances"]
 
     @cached_property
+    def simulator_config(self):
+        """The SimulatorConfig the scene was collected with (from meta.json)."""
+        from nolo.simulator.protocol import SimulatorConfig
+
+        recorded = self.meta.get("simulator", {})
+        if not recorded:
+            return SimulatorConfig(resolution=self.meta["resolution"])
+        fields = SimulatorConfig.__dataclass_fields__
+        return SimulatorConfig(**{k: v for k, v in recorded.items() if k in fields})
+
+    def visible(self) -> np.ndarray:
+        """(N, M) bool: object visible in the frame by the simulator's rule (min_visible_fraction)."""
+        return self.visible_pixels >= self.simulator_config.min_visible_pixels
+
+    def success_region(self) -> np.ndarray:
+        """(N, M) bool: the frame's pose would succeed for the object (visible and within
+        success_distance), the simulator's success predicate."""
+        return self.visible() & (self.distances <= self.simulator_config.success_distance)
+
+    def object_column(self, object_id: int) -> int:
+        """Column of an object id in the (N, M) per-object arrays (the order of ``objects``)."""
+        for i, o in enumerate(self.objects):
+            if o["id"] == object_id:
+                return i
+        raise ValueError(f"scene {self.scene_id} has no object {object_id}")
+
+    @cached_property
     def goals(self) -> list[GoalImage]:
         out = []
         for g in read_json(self.path / "goals.json"):

@@ -221,11 +221,8 @@ def _worker_init(progress=None, in_subprocess: bool = False) -> None:
 
 def _get_sim(scene: SceneRecord):
     from nolo.simulator.miniworld_backend import MiniWorldSimulator
-    from nolo.simulator.protocol import SimulatorConfig
 
-    sim_cfg = scene.meta.get("simulator", {})
-    fields = SimulatorConfig.__dataclass_fields__
-    cfg = SimulatorConfig(**{k: v for k, v in sim_cfg.items() if k in fields}) if sim_cfg else SimulatorConfig(resolution=scene.meta["resolution"])
+    cfg = scene.simulator_config
     key = json.dumps(asdict(cfg), sort_keys=True)
     if _state.get("sim_key") != key:
         if "sim" in _state:
