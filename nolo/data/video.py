@@ -64,23 +64,31 @@ def write_video(path: str | os.PathLike, frames: Iterable[np.ndarray], fps: int 
     return count
 
 
-def iter_video(path: str | os.PathLike) -> Iterator[np.ndarray]:
-    """Yield the frames of any video file FFmpeg can decode, as RGB uint8 arrays (H, W, 3)."""
+def iter_video(path: str | os.PathLike, pixel_format: str = "rgb24", threads: int = 0) -> Iterator[np.ndarray]:
+    """Yield the frames of any video file FFmpeg can decode, as uint8 arrays: (H, W, 3) RGB for
+    ``pixel_format="rgb24"`` (the default), (H, W) for ``"gray"`` (cheaper when colour is not needed).
+
+    ``threads`` > 0 fixes the number of decoder threads; 0 lets FFmpeg choose. Every failure
+    (missing file, not a video, damaged stream) raises `VideoError` naming the file.
+    """
     path = Path(path)
     if not path.is_file():
         raise VideoError(f"video file not found: {path}")
     try:
         container = av.open(str(path))
-    except av.error.FFmpegError as exc:
+    except (av.error.FFmpegError, OSError) as exc:
         raise VideoError(f"cannot read video {path}: {exc}") from None
     with container:
         if not container.streams.video:
             raise VideoError(f"no video stream in {path}")
         stream = container.streams.video[0]
-        stream.thread_type = "AUTO"
+        if threads > 0:
+            stream.thread_count = threads
+        else:
+            stream.thread_type = "AUTO"
         try:
             for frame in container.decode(stream):
-                yield frame.to_ndarray(format="rgb24")
+                yield frame.to_ndarray(format=pixel_format)
         except av.error.FFmpegError as exc:
             raise VideoError(f"damaged video {path}: {exc}") from None
 

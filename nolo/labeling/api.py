@@ -13,6 +13,7 @@ import numpy as np
 
 from nolo.actions import ACTION_NAMES
 from nolo.data.dataset import Dataset, DatasetError, Labels, SceneRecord, labels_path, read_labels, write_labels
+from nolo.data.video import VideoError, iter_video
 from nolo.labeling.flow import FlowBackend, available_backends, get_backend
 from nolo.labeling.matching import MATCHERS, MatchScorer
 from nolo.labeling.rule import DenseScorer, PairDetails, label_pairs, static_flags
@@ -65,27 +66,10 @@ def _to_gray(frame: np.ndarray) -> np.ndarray:
 
 def _iter_gray_video(path: Path, threads: int = 0) -> Iterable[np.ndarray]:
     """Decode straight to grey (the labeler never needs colour): cheaper than RGB."""
-    import av
-
-    if not path.is_file():
-        raise UnreadableVideoError(f"video file not found: {path}")
     try:
-        container = av.open(str(path))
-    except (av.error.FFmpegError, OSError) as exc:
-        raise UnreadableVideoError(f"cannot read video {path}: {exc}") from None
-    with container:
-        if not container.streams.video:
-            raise UnreadableVideoError(f"no video stream in {path}")
-        stream = container.streams.video[0]
-        if threads > 0:
-            stream.thread_count = threads
-        else:
-            stream.thread_type = "AUTO"
-        try:
-            for frame in container.decode(stream):
-                yield frame.to_ndarray(format="gray")
-        except av.error.FFmpegError as exc:
-            raise UnreadableVideoError(f"damaged video {path}: {exc}") from None
+        yield from iter_video(path, pixel_format="gray", threads=threads)
+    except VideoError as exc:
+        raise UnreadableVideoError(str(exc)) from None
 
 
 def load_frames(source, widths: Sequence[int], decode_threads: int = 0) -> tuple[list[list[np.ndarray]], tuple[int, int], str]:
