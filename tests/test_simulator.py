@@ -164,3 +164,17 @@ def test_vectorised_intersect_matches_miniworld(sim):
         assert (fast is True) == (slow is True) and (fast is None) == (slow is None)
         if fast not in (True, None):
             assert fast is slow
+
+
+def test_building_a_simulator_prints_nothing():
+    """MiniWorld's "Falling back to num_samples=4" (llvmpipe offers 4 samples) is not printed."""
+    import subprocess
+    import sys
+
+    code = (
+        "from nolo.simulator.miniworld_backend import MiniWorldSimulator\n"
+        "from nolo.simulator.protocol import SimulatorConfig\n"
+        "MiniWorldSimulator(SimulatorConfig(resolution=64)).close()\n"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120, check=True)
+    assert "Falling back" not in out.stdout + out.stderr

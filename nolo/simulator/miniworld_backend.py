@@ -38,10 +38,11 @@ import pyglet  # noqa: E402
 pyglet.options["headless"] = True
 pyglet.options["debug_gl"] = False  # no glGetError after every call: a quarter of the GL time
 
+import miniworld.miniworld as _miniworld_module  # noqa: E402
 from miniworld.entity import Box, ImageFrame, MeshEnt  # noqa: E402
 from miniworld.math import intersect_circle_segs  # noqa: E402
 from miniworld.miniworld import MiniWorldEnv  # noqa: E402
-from miniworld.opengl import Texture  # noqa: E402
+from miniworld.opengl import FrameBuffer, Texture  # noqa: E402
 from miniworld.params import DEFAULT_PARAMS  # noqa: E402
 from pyglet import gl  # noqa: E402
 
@@ -92,6 +93,22 @@ class _StaticBox(Box):
         return True
 
 
+class _DriverFrameBuffer(FrameBuffer):
+    """MiniWorld's FrameBuffer, asking for no more samples per pixel than the driver offers.
+
+    MiniWorldEnv asks for 8 (observations) and 16 (its unused human view); Mesa's llvmpipe
+    offers 4, and MiniWorld then prints "Falling back to num_samples=4" in every process that
+    builds a simulator. Asking for the driver's maximum builds the same framebuffer, quietly.
+    """
+
+    def __init__(self, width, height, num_samples=1):
+        max_samples = gl.GLint(0)
+        gl.glGetIntegerv(gl.GL_MAX_SAMPLES, byref(max_samples))
+        if max_samples.value > 0:
+            num_samples = min(num_samples, int(max_samples.value))
+        super().__init__(width, height, num_samples)
+
+
 class _HouseEnv(MiniWorldEnv):
     """MiniWorld environment whose world is built from a SceneSpec."""
 
@@ -109,15 +126,19 @@ class _HouseEnv(MiniWorldEnv):
         params.set("sky_color", [0.0, 0.0, 0.0])
         params.set("light_color", [0.65, 0.65, 0.65])
         params.set("light_ambient", [0.5, 0.5, 0.5])
-        super().__init__(
-            obs_width=config.resolution,
-            obs_height=config.resolution,
-            window_width=8,
-            window_height=8,
-            params=params,
-            domain_rand=False,
-            max_episode_steps=10**9,
-        )
+        _miniworld_module.FrameBuffer = _DriverFrameBuffer  # MiniWorldEnv.__init__ builds two
+        try:
+            super().__init__(
+                obs_width=config.resolution,
+                obs_height=config.resolution,
+                window_width=8,
+                window_height=8,
+                params=params,
+                domain_rand=False,
+                max_episode_steps=10**9,
+            )
+        finally:
+            _miniworld_module.FrameBuffer = FrameBuffer
 
     def _gen_world(self):
         if self.spec is None:  # MiniWorldEnv.__init__ resets once before any scene is loaded
@@ -301,8 +322,6 @@ class MiniWorldSimulator:
 
     def render_top_view(self, size: int = 512) -> np.ndarray:
         """MiniWorld's own orthographic top view (the floor plan renderer in topdown.py draws on it)."""
-        from miniworld.opengl import FrameBuffer
-
         fb = FrameBuffer(size, size, 1)
         return self._env.render_top_view(fb, render_agent=False)
 
