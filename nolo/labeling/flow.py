@@ -109,14 +109,18 @@ def load_state_dict(path: str | os.PathLike) -> dict[str, Any]:
     path = Path(path)
     if not path.is_file():
         raise FileNotFoundError(f"weights file not found: {path}")
-    if path.suffix == ".safetensors":
-        from safetensors.torch import load_file
+    try:
+        if path.suffix == ".safetensors":
+            from safetensors.torch import load_file
 
-        return load_file(str(path))
-    import torch
+            return load_file(str(path))
+        import torch
 
-    # weights_only refuses pickled code objects: a downloaded checkpoint cannot run anything.
-    state = torch.load(str(path), map_location="cpu", weights_only=True)
+        # weights_only refuses pickled code objects: a downloaded checkpoint cannot run anything.
+        state = torch.load(str(path), map_location="cpu", weights_only=True)
+    except Exception as exc:  # noqa: BLE001 - any failure means "not a readable tensor-only weights file"
+        first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
+        raise ValueError(f"cannot read weights file {path} (.safetensors or a tensor-only .pt/.pth): {first}") from None
     if isinstance(state, dict) and "state_dict" in state and isinstance(state["state_dict"], dict):
         state = state["state_dict"]
     return state
@@ -142,7 +146,11 @@ class RAFTBackend(FlowBackend):
         builder = getattr(of, model)
         if Path(str(weights)).suffix in (".safetensors", ".pt", ".pth", ".bin") or Path(str(weights)).exists():
             net = builder(weights=None)
-            net.load_state_dict(load_state_dict(weights))
+            try:
+                net.load_state_dict(load_state_dict(weights))
+            except RuntimeError as exc:  # keys or shapes of another model
+                first = str(exc).strip().splitlines()[0]
+                raise ValueError(f"weights file {weights} does not fit {model}: {first}") from None
             self.weights = str(Path(weights).name)
         else:
             enum = of.Raft_Small_Weights if model == "raft_small" else of.Raft_Large_Weights

@@ -23,12 +23,21 @@ from pathlib import Path
 from typing import Any
 
 import torch
-from safetensors.torch import load_file, save_file
+from safetensors.torch import load_file as _load_file
+from safetensors.torch import save_file
 
 from nolo.fileio import read_json, write_json
 from nolo.training.config import Config, config_differences
 
 CKPT, PARTIAL, OLD = "checkpoint", "checkpoint.partial", "checkpoint.old"
+
+
+def load_file(path: str) -> dict[str, torch.Tensor]:
+    """The tensors of a safetensors file; a damaged or half-written file is one-line ValueError."""
+    try:
+        return _load_file(path)
+    except Exception as exc:  # safetensors' SafetensorError, or OSError
+        raise ValueError(f"damaged weights file {path}: {exc}") from None
 
 
 def checkpoint_dir(run_dir: str | os.PathLike) -> Path | None:
