@@ -111,11 +111,13 @@ def test_tables_hold_the_numbers_of_the_results_file(evaluated):
 class _Refs(HTMLParser):
     def __init__(self):
         super().__init__()
-        self.refs, self.tables = [], 0
+        self.refs, self.tables, self.wrapped, self._last = [], 0, 0, None
 
     def handle_starttag(self, tag, attrs):
         a = dict(attrs)
         self.tables += tag == "table"
+        self.wrapped += tag == "table" and self._last == ("div", "table-wrap")
+        self._last = (tag, a.get("class"))
         if tag in ("img", "a") and (a.get("src") or a.get("href")):
             self.refs.append(a.get("src") or a.get("href"))
 
@@ -126,6 +128,8 @@ def test_index_html_links_everything(evaluated):
     p = _Refs()
     p.feed(page)
     assert p.tables == 4  # two tables per setting
+    # a table wider than the page scrolls inside its own box
+    assert p.wrapped == p.tables and ".table-wrap{max-width:100%;overflow-x:auto" in page
     assert len([r for r in p.refs if r.endswith(".png")]) == 2 * (2 + 4)
     for ref in p.refs:
         assert (out / ref).is_file(), ref

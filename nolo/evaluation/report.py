@@ -183,7 +183,8 @@ def episode_map(rec: dict, dataset_root, path: Path) -> None:
 def _html_table(header: list[str], rows: list[list[str]]) -> str:
     head = "".join(f"<th>{html.escape(h)}</th>" for h in header)
     body = "".join("<tr>" + "".join(f"<td>{html.escape(c)}</td>" for c in r) + "</tr>" for r in rows)
-    return f"<table><thead><tr>{head}</tr></thead><tbody>{body}</tbody></table>"
+    # the comparison table gets 4 columns per split: wide ones scroll inside their box, not the page
+    return f"<div class='table-wrap'><table><thead><tr>{head}</tr></thead><tbody>{body}</tbody></table></div>"
 
 
 def write_report(records: list[dict], out_dir, dataset_root=None, maps: int = 6, title: str = "nolo evaluation") -> Path:
@@ -238,8 +239,10 @@ def write_report(records: list[dict], out_dir, dataset_root=None, maps: int = 6,
     page = (
         "<!DOCTYPE html><html lang='en'><head><meta charset='utf-8'>"
         f"<title>{html.escape(title)}</title><style>"
-        "body{font-family:sans-serif;margin:2em;max-width:1400px}table{border-collapse:collapse;margin:1em 0;font-size:13px}"
-        "td,th{border:1px solid #bbb;padding:3px 7px;text-align:right}td:first-child,th:first-child{text-align:left}"
+        "body{font-family:sans-serif;margin:2em;max-width:1400px}"
+        ".table-wrap{max-width:100%;overflow-x:auto;margin:1em 0}table{border-collapse:collapse;font-size:13px}"
+        "td,th{border:1px solid #bbb;padding:3px 7px;text-align:right;white-space:nowrap}"
+        "th{white-space:normal;min-width:4em}td:first-child,th:first-child{text-align:left}"
         "th{background:#eef}.charts img{max-width:48%;margin-right:1%}.maps{display:flex;flex-wrap:wrap;gap:12px}"
         "figure{width:420px;margin:0}figure img{width:100%}figcaption{font-size:12px}"
         "</style></head><body>"
