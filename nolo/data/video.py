@@ -70,6 +70,11 @@ def iter_video(path: str | os.PathLike, pixel_format: str = "rgb24", threads: in
 
     ``threads`` > 0 fixes the number of decoder threads; 0 lets FFmpeg choose. Every failure
     (missing file, not a video, damaged stream) raises `VideoError` naming the file.
+
+    A truncated file whose header survived is an error too: FFmpeg's frame-threaded decoding
+    swallows the decode error of the missing data and just ends early, so the number of frames
+    decoded is compared with the number the container lists. A container that lists none (some
+    MKV / WebM files) is decoded with slice threads only, which report decode errors.
     """
     path = Path(path)
     if not path.is_file():
@@ -82,15 +87,22 @@ def iter_video(path: str | os.PathLike, pixel_format: str = "rgb24", threads: in
         if not container.streams.video:
             raise VideoError(f"no video stream in {path}")
         stream = container.streams.video[0]
+        listed = int(stream.frames or 0)
         if threads > 0:
             stream.thread_count = threads
-        else:
+        if listed <= 0:
+            stream.thread_type = "SLICE"  # frame threads would hide a decode error (see above)
+        elif threads <= 0:
             stream.thread_type = "AUTO"
+        decoded = 0
         try:
             for frame in container.decode(stream):
+                decoded += 1
                 yield frame.to_ndarray(format=pixel_format)
         except av.error.FFmpegError as exc:
             raise VideoError(f"damaged video {path}: {exc}") from None
+        if decoded < listed:
+            raise VideoError(f"truncated or damaged video {path}: decoded {decoded} of the {listed} frames its header lists")
 
 
 def read_video(path: str | os.PathLike) -> np.ndarray:
