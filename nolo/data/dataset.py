@@ -75,6 +75,10 @@ class Labels:
 
 
 def labels_path(scene_dir: str | os.PathLike, name: str) -> Path:
+    """<scene_dir>/labels/<name>.json; a name is a plain identifier, so it stays in that folder."""
+    from nolo.validation import check_name
+
+    check_name("label set name", name)
     return Path(scene_dir) / "labels" / f"{name}.json"
 
 
@@ -206,6 +210,11 @@ class SceneRecord:
     def distances(self) -> np.ndarray:
         """(N, M) agent-centre to object-surface distance (metres) at each frame."""
         return self._trajectory["distances"]
+
+    @property
+    def backend(self) -> str:
+        """Name of the simulator backend the scene was collected with (nolo.simulator.get_backend)."""
+        return self.meta.get("simulator", {}).get("backend", "miniworld")
 
     @cached_property
     def simulator_config(self):
