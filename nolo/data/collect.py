@@ -37,7 +37,8 @@ import numpy as np
 from nolo.actions import Action
 from nolo.data.dataset import FORMAT_VERSION, Dataset, DatasetError, partial_dir
 from nolo.fileio import read_json, write_json, write_npz
-from nolo.simulator.protocol import Pose, SimulatorConfig
+from nolo.simulator.backends import DEFAULT_BACKEND, Backend, get_backend
+from nolo.simulator.protocol import Pose, Scene, Simulator, SimulatorConfig
 
 
 @dataclass
@@ -123,28 +124,6 @@ def collector_rollout(sim, start: Pose, num_steps: int, cfg: CollectConfig, rng:
             n_collisions += 1
             pending_turns = 1 + int(rng.choice(3, p=cfg.turn_probs))
     return np.array(actions, dtype=np.int8), np.array(collisions, dtype=bool), np.array(poses, dtype=np.float32)
-
-
-def objects_in_sight(spec, walls: np.ndarray, poses: np.ndarray, fov_deg: float, sight_range: float) -> set[int]:
-    """Targets that some pose sees by line of sight (used to rank rollouts cheaply)."""
-    from nolo.simulator.navigation import segments_cross
-
-    seen: set[int] = set()
-    half = math.radians(fov_deg) / 2 + math.radians(5)
-    for i, obj in enumerate(spec.targets):
-        dx, dz = obj.x - poses[:, 0], obj.z - poses[:, 1]
-        dist = np.hypot(dx, dz)
-        bearing = np.arctan2(-dz, dx)  # heading convention: forward = (cos d, -sin d)
-        off = np.abs((bearing - poses[:, 2] + np.pi) % (2 * np.pi) - np.pi)
-        cand = np.nonzero((dist < sight_range) & (off < half))[0]
-        if len(cand) == 0:
-            continue
-        # pull the end point slightly towards the agent so a painting on a wall is not "behind" it
-        k = np.maximum(dist[cand] - 0.05, 0) / np.maximum(dist[cand], 1e-6)
-        ends = np.stack([poses[cand, 0] + dx[cand] * k, poses[cand, 1] + dz[cand] * k], axis=1)
-        if (~segments_cross(poses[cand, :2], ends, walls)).any():
-            seen.add(i)
-    return seen
 
 
 # --------------------------------------------------------------------------- goal images
@@ -239,12 +218,13 @@ def make_episodes(sim, goals: dict[int, list[str]], visible: np.ndarray, context
 # --------------------------------------------------------------------------- one scene
 
 
-def collect_scene(sim, spec, out_root: str | os.PathLike, cfg: CollectConfig, progress=None) -> SceneStats:
-    """Collect one scene into out_root/<scene_id>/ (atomically). `sim` is a loaded-or-not simulator."""
+def collect_scene(sim: Simulator, spec: Scene, out_root: str | os.PathLike, cfg: CollectConfig, progress=None,
+                  backend: str = DEFAULT_BACKEND) -> SceneStats:
+    """Collect one scene into out_root/<scene_id>/ (atomically). `sim` is a simulator of `backend`
+    (the name meta.json records), with a scene loaded or not."""
     import cv2
 
     from nolo.data.video import write_video
-    from nolo.simulator.navigation import wall_segments
 
     t0 = time.time()
     out_root = Path(out_root)
@@ -260,14 +240,13 @@ def collect_scene(sim, spec, out_root: str | os.PathLike, cfg: CollectConfig, pr
     steps = cfg.num_frames - 1
 
     # 1. K rollouts without rendering; keep the most object-diverse one
-    walls = wall_segments(spec)
     best = None
     rollout_scores = []
     for k in range(cfg.rollouts):
         rng = scene_seed(spec.scene_id, cfg.seed, "rollout", str(k))
         start = sim.nav.sample_pose(rng)
         actions, collisions, poses = collector_rollout(sim, start, steps, cfg, rng)
-        score = len(objects_in_sight(spec, walls, poses, sim.config.fov_y, cfg.sight_range))
+        score = len(sim.objects_in_sight(poses, cfg.sight_range))
         rollout_scores.append(score)
         if best is None or score > best[0]:
             best = (score, k, start, actions, collisions, poses)
@@ -342,7 +321,7 @@ def collect_scene(sim, spec, out_root: str | os.PathLike, cfg: CollectConfig, pr
         "num_frames": cfg.num_frames,
         "fps": cfg.fps,
         "resolution": sim.config.resolution,
-        "simulator": {"backend": "miniworld", **asdict(sim.config)},
+        "simulator": {"backend": backend, **asdict(sim.config)},
         "collector": {
             **asdict(cfg),
             "kept_rollout": best_k,
@@ -371,7 +350,7 @@ def collect_scene(sim, spec, out_root: str | os.PathLike, cfg: CollectConfig, pr
 
 # --------------------------------------------------------------------------- many scenes
 
-_worker_sim = None
+_worker: dict = {}
 
 
 def _die_with_parent() -> None:
@@ -387,21 +366,19 @@ def _die_with_parent() -> None:
             pass
 
 
-def _worker_init(sim_config: dict, in_subprocess: bool = False) -> None:
-    global _worker_sim
+def _worker_init(sim_config: dict, backend: Backend, in_subprocess: bool = False) -> None:
     if in_subprocess:
         _die_with_parent()
-    from nolo.simulator.miniworld_backend import MiniWorldSimulator
-
-    _worker_sim = MiniWorldSimulator(SimulatorConfig(**sim_config))
+    backend = get_backend(backend)
+    _worker.clear()
+    _worker["backend"], _worker["sim"] = backend, backend.create(SimulatorConfig(**sim_config))
 
 
 def _worker_collect(scene_id: str, out_root: str, cfg: dict) -> SceneStats:
-    from nolo.simulator.scenes import scene_from_id
-
     cfg = dict(cfg)
     cfg["turn_probs"] = tuple(cfg["turn_probs"])
-    return collect_scene(_worker_sim, scene_from_id(scene_id), out_root, CollectConfig(**cfg))
+    backend = _worker["backend"]
+    return collect_scene(_worker["sim"], backend.scene(scene_id), out_root, CollectConfig(**cfg), backend=backend.name)
 
 
 def _check_compatible(out_root: Path, sim_config: SimulatorConfig, cfg: CollectConfig) -> None:
@@ -425,10 +402,18 @@ def collect(
     cfg: CollectConfig | None = None,
     workers: int = 1,
     show_progress: bool = True,
+    backend: str | Backend = DEFAULT_BACKEND,
 ) -> list[SceneStats]:
-    """Collect scenes in parallel worker processes; complete scenes are skipped (resumable)."""
+    """Collect scenes in parallel worker processes; complete scenes are skipped (resumable).
+
+    `backend` names the simulator backend (nolo.simulator.register_backend) whose scenes the
+    ids are; meta.json records it, and evaluation builds the same backend from it.
+    """
     from tqdm import tqdm
 
+    backend = get_backend(backend)
+    for sid in scene_ids:
+        backend.scene(sid)  # an unknown id fails here, before any worker starts
     sim_config = sim_config or SimulatorConfig()
     cfg = cfg or CollectConfig()
     out_root = Path(out_root)
@@ -439,7 +424,7 @@ def collect(
     bar = tqdm(total=len(scene_ids), initial=len(stats), desc="collect", unit="scene", disable=not show_progress)
     try:
         if workers <= 1:
-            _worker_init(asdict(sim_config))
+            _worker_init(asdict(sim_config), backend)
             for sid in todo:
                 stats.append(_worker_collect(sid, str(out_root), asdict(cfg)))
                 bar.update(1)
@@ -447,7 +432,8 @@ def collect(
             import multiprocessing as mp
 
             with ProcessPoolExecutor(
-                max_workers=workers, mp_context=mp.get_context("spawn"), initializer=_worker_init, initargs=(asdict(sim_config), True)
+                max_workers=workers, mp_context=mp.get_context("spawn"), initializer=_worker_init,
+                initargs=(asdict(sim_config), backend, True)
             ) as pool:
                 futures = [pool.submit(_worker_collect, sid, str(out_root), asdict(cfg)) for sid in todo]
                 for fut in as_completed(futures):

@@ -1,24 +1,16 @@
 """Simulators behind one protocol; the embedded default is a MiniWorld house simulator.
 
 `nolo.simulator.miniworld_backend.MiniWorldSimulator` opens a headless OpenGL context when
-created, so it is imported on demand, not here.
+created, so it is imported on demand (`make_simulator("miniworld", config)`), not here.
 """
 
+from nolo.simulator.backends import Backend, backend_names, get_backend, make_simulator, register_backend
 from nolo.simulator.navigation import NavigationGrid
-from nolo.simulator.protocol import Observation, Pose, Simulator, SimulatorConfig
+from nolo.simulator.protocol import Navigation, Observation, Pose, Scene, SceneObject, Simulator, SimulatorConfig
 from nolo.simulator.scenes import FAMILIES, SPLITS, SceneSpec, generate_scene, scene_from_id, split_scenes
 
-
-def make_simulator(backend: str = "miniworld", config: SimulatorConfig | None = None) -> Simulator:
-    """Create a simulator by backend name."""
-    if backend == "miniworld":
-        from nolo.simulator.miniworld_backend import MiniWorldSimulator
-
-        return MiniWorldSimulator(config)
-    raise ValueError(f"unknown simulator backend {backend!r}; available: miniworld")
-
-
 __all__ = [
-    "FAMILIES", "SPLITS", "NavigationGrid", "Observation", "Pose", "SceneSpec", "Simulator", "SimulatorConfig",
-    "generate_scene", "make_simulator", "scene_from_id", "split_scenes",
+    "FAMILIES", "SPLITS", "Backend", "Navigation", "NavigationGrid", "Observation", "Pose", "Scene", "SceneObject",
+    "SceneSpec", "Simulator", "SimulatorConfig", "backend_names", "generate_scene", "get_backend", "make_simulator",
+    "register_backend", "scene_from_id", "split_scenes",
 ]

@@ -19,7 +19,7 @@ from pathlib import Path
 import numpy as np
 
 from nolo.actions import Action
-from nolo.simulator.navigation import NavigationGrid, surface_distance
+from nolo.simulator.navigation import NavigationGrid, objects_in_sight, surface_distance
 from nolo.simulator.protocol import Observation, Pose, SimulatorConfig
 from nolo.simulator.scenes import DOOR_HEIGHT, WALL_HEIGHT, SceneSpec, miniworld_asset_dir
 
@@ -319,6 +319,11 @@ class MiniWorldSimulator:
             obs.visible_pixels[object_id] >= self.config.min_visible_pixels
             and obs.distances[object_id] <= self.config.success_distance
         )
+
+    def objects_in_sight(self, poses: np.ndarray, sight_range: float) -> set[int]:
+        """Targets some pose sees by line of sight: in the field of view, within range, no wall between."""
+        self._require_scene()
+        return objects_in_sight(self.spec, self.nav.walls, poses, self.config.fov_y, sight_range)
 
     def render_top_view(self, size: int = 512) -> np.ndarray:
         """MiniWorld's own orthographic top view (the floor plan renderer in topdown.py draws on it)."""

@@ -97,6 +97,26 @@ def segments_cross(p, q, segs: np.ndarray) -> np.ndarray:
     return hit.any(axis=1)
 
 
+def objects_in_sight(spec: SceneSpec, walls: np.ndarray, poses: np.ndarray, fov_deg: float, sight_range: float) -> set[int]:
+    """Targets that some pose sees by line of sight (used to rank rollouts cheaply)."""
+    seen: set[int] = set()
+    half = math.radians(fov_deg) / 2 + math.radians(5)
+    for i, obj in enumerate(spec.targets):
+        dx, dz = obj.x - poses[:, 0], obj.z - poses[:, 1]
+        dist = np.hypot(dx, dz)
+        bearing = np.arctan2(-dz, dx)  # heading convention: forward = (cos d, -sin d)
+        off = np.abs((bearing - poses[:, 2] + np.pi) % (2 * np.pi) - np.pi)
+        cand = np.nonzero((dist < sight_range) & (off < half))[0]
+        if len(cand) == 0:
+            continue
+        # pull the end point slightly towards the agent so a painting on a wall is not "behind" it
+        k = np.maximum(dist[cand] - 0.05, 0) / np.maximum(dist[cand], 1e-6)
+        ends = np.stack([poses[cand, 0] + dx[cand] * k, poses[cand, 1] + dz[cand] * k], axis=1)
+        if (~segments_cross(poses[cand, :2], ends, walls)).any():
+            seen.add(i)
+    return seen
+
+
 # the 16-neighbourhood: steps (dr, dc) with max(|dr|, |dc|) <= 2 that are not multiples of shorter ones
 _OFFSETS = np.array(
     [(dr, dc) for dr in range(-2, 3) for dc in range(-2, 3) if (dr or dc) and math.gcd(abs(dr), abs(dc)) == 1]

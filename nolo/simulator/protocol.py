@@ -1,14 +1,18 @@
 """The simulator protocol: what the rest of nolo asks of any backend.
 
 A backend (the embedded MiniWorld house simulator; RoboTHOR or Habitat could be added)
-implements `Simulator`. Everything above it (collection, evaluation) only uses this
-surface, so a new backend needs no change elsewhere.
+implements `Simulator` for scenes that implement `Scene`, with a `Navigation` for the loaded
+scene, and is registered by name (`nolo.simulator.register_backend`). Everything above it
+(collection, evaluation) only uses this surface, and builds simulators and scenes from the
+backend named in a dataset's metadata, so a new backend needs no change elsewhere.
+tests/gridworld.py is a second backend, in numpy only, that collection and evaluation run on.
 """
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass, field
-from typing import NamedTuple, Protocol, runtime_checkable
+from typing import Any, NamedTuple, Protocol, runtime_checkable
 
 import numpy as np
 
@@ -70,14 +74,94 @@ class Observation:
     info: dict = field(default_factory=dict)
 
 
+class SceneObject(Protocol):
+    """A target object of a scene (a goal candidate), as the collector records it in meta.json."""
+
+    id: int
+    """Index of the object in the scene's target list and in every per-object array."""
+    category: str
+    """What a goal image shows, e.g. "chair"; the same name across scenes and backends."""
+    kind: str
+    """How the backend draws it (MiniWorld: "mesh", "box" or "frame")."""
+    asset: str
+    """The backend's name for its look (a mesh, a colour, a texture)."""
+    x: float
+    """Position on the floor plane, metres."""
+    z: float
+    dir: float
+    """Facing direction, radians."""
+    radius: float
+    """Footprint radius, metres (0 for objects on a wall)."""
+    height: float
+    """Height, metres."""
+    size: float
+    """Side or width, metres."""
+
+
+class Scene(Protocol):
+    """A scene a backend loads: pure data, a function of its id (no rendering context needed)."""
+
+    family: str
+    """Scene family, e.g. "apartments"; recorded in meta.json and used to select scenes."""
+    topology: int
+    """Which floor plan of the family."""
+    layout: int
+    """Which placement of the targets in that floor plan."""
+    split: str
+    """Train / test split of the scene within its family, e.g. "train" or "unseen_room"."""
+
+    @property
+    def scene_id(self) -> str:
+        """Unique name of the scene, also its folder name in a dataset (lower case, "family-rest")."""
+
+    @property
+    def targets(self) -> Sequence[SceneObject]:
+        """The goal candidates, in id order."""
+
+    def to_dict(self) -> dict[str, Any]:
+        """Everything that defines the scene, JSON-serialisable (written into meta.json)."""
+
+
+class Navigation(Protocol):
+    """Free space and geodesic distances of a loaded scene, on a grid of cells over the floor.
+
+    Cells are indexed (row, column); `to_world` gives a cell's centre. Every array is one
+    value per cell, shaped like `navigable`.
+    """
+
+    navigable: np.ndarray
+    """(R, C) bool: cells where the agent may stand and that connect to each other (episode starts)."""
+
+    def to_world(self, row: int, col: int) -> tuple[float, float]:
+        """(x, z) in metres of a cell's centre."""
+
+    def sample_pose(self, rng: np.random.Generator) -> Pose:
+        """A random navigable pose (a heading the actions can reach)."""
+
+    def success_region(self, object_id: int) -> np.ndarray:
+        """(R, C) bool: navigable cells within the success distance of the object (visibility not included)."""
+
+    def distance_field(self, object_id: int) -> np.ndarray:
+        """(R, C) float: geodesic distance in metres from each cell to the object's success region (inf: unreachable)."""
+
+    def geodesic_distance(self, x: float, z: float, object_id: int) -> float:
+        """Geodesic distance in metres from a floor point to the object's success region."""
+
+
 @runtime_checkable
 class Simulator(Protocol):
-    """A navigable 3D scene with one RGB camera and the four discrete actions."""
+    """A navigable scene with one RGB camera and the four discrete actions (nolo.actions.Action).
+
+    After `load_scene`, `spec` is the loaded scene and `nav` its navigation grid; before, both
+    are None.
+    """
 
     config: SimulatorConfig
+    spec: Scene | None
+    nav: Navigation | None
 
-    def load_scene(self, scene) -> None:
-        """Build the scene (a SceneSpec for the embedded backend)."""
+    def load_scene(self, scene: Scene) -> None:
+        """Build the scene (what the backend's registered `scene(scene_id)` returns)."""
 
     def reset(self, pose: Pose | None = None) -> Observation:
         """Place the agent (a random navigable pose when None) and observe."""
@@ -94,9 +178,20 @@ class Simulator(Protocol):
     def render_at(self, pose: Pose) -> Observation:
         """Observe from another pose, leaving the agent where it is."""
 
+    def is_success(self, obs: Observation, object_id: int) -> bool:
+        """Whether the observation counts as having reached the object (the backend's success rule;
+        the embedded one: visible in at least `config.min_visible_pixels` and within `config.success_distance`)."""
+
+    def objects_in_sight(self, poses: np.ndarray, sight_range: float) -> set[int]:
+        """Ids of the targets that some pose of (N, 3) x, z, heading sees within `sight_range` metres,
+        without rendering: a cheap estimate the collector ranks its rollouts by."""
+
     @property
-    def pose(self) -> Pose: ...
+    def pose(self) -> Pose:
+        """The agent's current pose."""
 
-    def set_pose(self, pose: Pose) -> None: ...
+    def set_pose(self, pose: Pose) -> None:
+        """Move the agent to a pose without observing."""
 
-    def close(self) -> None: ...
+    def close(self) -> None:
+        """Release what the backend holds (a rendering context, a server)."""
