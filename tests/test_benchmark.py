@@ -1,15 +1,12 @@
 """`nolo benchmark` end to end on two tiny collected scenes: labels, seeds, resume, tables."""
 
 import json
-import sys
 from pathlib import Path
 
 import pytest
 
-sys.path.insert(0, str(Path(__file__).parent))
-from conftest_training import TINY_OVERRIDES  # noqa: E402
-
-from nolo.benchmark import BenchmarkConfig, run_benchmark, run_dir, slug  # noqa: E402
+from nolo.benchmark import BenchmarkConfig, run_benchmark, run_dir, slug
+from tests.helpers.tiny_runs import TINY_OVERRIDES
 
 
 @pytest.fixture(scope="module")

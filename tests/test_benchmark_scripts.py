@@ -8,8 +8,7 @@ from pathlib import Path
 import pytest
 import torch
 
-sys.path.insert(0, str(Path(__file__).parent))
-from conftest_training import make_tiny_run  # noqa: E402
+from tests.helpers.tiny_runs import make_tiny_run
 
 BENCH = Path(__file__).parent.parent / "benchmarks"
 torch.set_num_threads(1)

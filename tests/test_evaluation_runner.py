@@ -251,10 +251,8 @@ def test_stop_detection_script_scores_a_view_head(tiny_ds, tmp_path):
     import subprocess
     import sys
 
-    sys.path.insert(0, str(Path(__file__).parent))
-    from conftest_training import TINY_OVERRIDES
-
     from nolo.training import train
+    from tests.helpers.tiny_runs import TINY_OVERRIDES
 
     extra = " train.labels=ground_truth train.steps=2 train.family=apartments"
     train("cpu", tiny_ds, tmp_path / "view", TINY_OVERRIDES + extra + " model.termination_from=view")

@@ -8,7 +8,6 @@ import pickle
 
 import numpy as np
 import pytest
-from labeling_fixtures import F, L, R, SyntheticCamera, render_miniworld, synthetic_walk, texture
 
 from nolo.actions import Action
 from nolo.data.dataset import Dataset, SceneRecord, labels_path, read_labels
@@ -34,6 +33,7 @@ from nolo.labeling import (
     video_labels_path,
 )
 from nolo.labeling.rule import DenseScorer
+from tests.helpers.camera_motion import F, L, R, SyntheticCamera, render_miniworld, synthetic_walk, texture
 
 
 @pytest.fixture(scope="module")
@@ -44,7 +44,7 @@ def walk85():
 @pytest.fixture(scope="module")
 def rendered():
     frames, blocked = render_miniworld()
-    from labeling_fixtures import RENDERED_ACTIONS
+    from tests.helpers.camera_motion import RENDERED_ACTIONS
 
     return frames, np.array(RENDERED_ACTIONS), blocked
 

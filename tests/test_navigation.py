@@ -2,9 +2,9 @@ import math
 
 import numpy as np
 import pytest
-from conftest import box, make_spec, painting, room
 
 from nolo.simulator.navigation import NavigationGrid, segments_cross, surface_distance, wall_segments
+from tests.helpers.floor_plans import box, make_spec, painting, room
 
 
 def test_geodesic_in_a_straight_corridor_is_the_straight_line():

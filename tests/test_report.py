@@ -5,18 +5,14 @@ import csv
 import json
 import shutil
 import subprocess
-import sys
 from html.parser import HTMLParser
-from pathlib import Path
 
 import numpy as np
 import pytest
 
-sys.path.insert(0, str(Path(__file__).parent))
-from conftest_training import TINY_OVERRIDES  # noqa: E402
-
-from nolo.evaluation import evaluate, read_results  # noqa: E402
-from nolo.evaluation.report import write_report  # noqa: E402
+from nolo.evaluation import evaluate, read_results
+from nolo.evaluation.report import write_report
+from tests.helpers.tiny_runs import TINY_OVERRIDES
 
 STEPS = 20
 

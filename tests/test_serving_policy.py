@@ -1,20 +1,16 @@
 """NoloPolicy: look-once context cache, recurrent state, the appendix inference rule,
 semantic-action repeats, STOP, any resolution, and one-line errors."""
 
-import sys
-from pathlib import Path
 
 import numpy as np
 import pytest
 import torch
 
-sys.path.insert(0, str(Path(__file__).parent))
-from conftest_training import TINY_OVERRIDES, make_tiny_run  # noqa: E402
-
-from nolo.actions import Action, from_semantic  # noqa: E402
-from nolo.data.dataset import Dataset  # noqa: E402
-from nolo.serving.policy import NoloPolicy  # noqa: E402
-from nolo.training import train  # noqa: E402
+from nolo.actions import Action, from_semantic
+from nolo.data.dataset import Dataset
+from nolo.serving.policy import NoloPolicy
+from nolo.training import train
+from tests.helpers.tiny_runs import TINY_OVERRIDES, make_tiny_run
 
 torch.set_num_threads(1)
 

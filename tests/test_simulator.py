@@ -2,11 +2,11 @@ import math
 
 import numpy as np
 import pytest
-from conftest import box, make_spec, mesh, painting, room
 
 from nolo.actions import Action
 from nolo.simulator.protocol import Pose, Simulator, SimulatorConfig
 from nolo.simulator.scenes import TARGET_CATEGORIES, generate_scene, object_radius
+from tests.helpers.floor_plans import box, make_spec, mesh, painting, room
 
 
 def test_implements_the_protocol(sim):

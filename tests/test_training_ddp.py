@@ -3,12 +3,10 @@
 import json
 import subprocess
 import sys
-from pathlib import Path
 
 import pytest
 
-sys.path.insert(0, str(Path(__file__).parent))
-from conftest_training import TINY_OVERRIDES, make_tiny_dataset  # noqa: E402
+from tests.helpers.tiny_runs import TINY_OVERRIDES, make_tiny_dataset
 
 SCRIPT = """
 import hashlib, json, os, sys

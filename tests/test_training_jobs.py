@@ -1,15 +1,11 @@
 """Training runs side by side (nolo/training/jobs.py): same weights as one after another, resume, errors."""
 
-import sys
-from pathlib import Path
 
 import pytest
 from safetensors.torch import load_file
 
-sys.path.insert(0, str(Path(__file__).parent))
-from conftest_training import TINY_OVERRIDES, make_tiny_dataset  # noqa: E402
-
-from nolo.training.jobs import TrainJob, finished, train_runs  # noqa: E402
+from nolo.training.jobs import TrainJob, finished, train_runs
+from tests.helpers.tiny_runs import TINY_OVERRIDES, make_tiny_dataset
 
 
 def _jobs(root, out, steps=2):

@@ -1,20 +1,15 @@
 """End-to-end training on a tiny rendered dataset: samples, learning, exact resume, refusals."""
 
 import json
-import sys
-from pathlib import Path
 
 import numpy as np
 import pytest
 import torch
 
-sys.path.insert(0, str(Path(__file__).parent))
-from conftest_training import TINY_OVERRIDES, make_tiny_dataset  # noqa: E402
-
-from nolo.actions import to_semantic  # noqa: E402
-from nolo.data.dataset import Dataset  # noqa: E402
-from nolo.training import Trainer, load_policy, make_config, train  # noqa: E402
-from nolo.training.data import (  # noqa: E402
+from nolo.actions import to_semantic
+from nolo.data.dataset import Dataset
+from nolo.training import Trainer, load_policy, make_config, train
+from nolo.training.data import (
     Sampler,
     TrainingData,
     context_without_observed,
@@ -23,6 +18,7 @@ from nolo.training.data import (  # noqa: E402
     moving_frames,
     select_context,
 )
+from tests.helpers.tiny_runs import TINY_OVERRIDES, make_tiny_dataset
 
 torch.set_num_threads(1)
 

@@ -1,5 +1,5 @@
 """A tiny procedurally rendered dataset in the layout of nolo/data/dataset.py, for model and
-training tests. Import it explicitly: ``from conftest_training import make_tiny_dataset``.
+training tests. Import it explicitly: ``from tests.helpers.tiny_runs import make_tiny_dataset``.
 
 Each scene is a random smooth panorama. The camera sees a window of it: a turn shifts the
 window by 1/12 of the panorama (30 degrees), a forward step zooms in by 15 %. The collector
