@@ -5,6 +5,8 @@ See docs/labeling.md for the decision rule and the calibration.
 
 from nolo.labeling.api import (
     DEFAULT_BACKEND,
+    CalibrationError,
+    CalibrationWarning,
     LabelingError,
     MixedFrameSizeError,
     UnreadableVideoError,
@@ -38,6 +40,8 @@ __all__ = [
     "DISBackend",
     "FarnebackBackend",
     "FlowBackend",
+    "CalibrationError",
+    "CalibrationWarning",
     "LabelingError",
     "MatchScorer",
     "MixedFrameSizeError",

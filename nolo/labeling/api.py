@@ -42,6 +42,24 @@ class MixedFrameSizeError(LabelingError):
     pass
 
 
+class CalibrationError(LabelingError):
+    """The per-video self-calibration found no turn: the labels would all be MoveForward."""
+
+
+class CalibrationWarning(UserWarning):
+    """Labels written although the self-calibration found no turn (every moving pair is MoveForward)."""
+
+
+MIN_WIDTH, MAX_WIDTH = 16, 1024  # working widths the decision rule accepts (the video's own width at most)
+
+
+def check_width(width: int | None) -> None:
+    """A working width (None: the backend's default) in MIN_WIDTH..MAX_WIDTH."""
+    from nolo.validation import check_int
+
+    check_int("--width", width, MIN_WIDTH, MAX_WIDTH)
+
+
 def backend_names() -> list[str]:
     """Every name `backend=` accepts."""
     return sorted(set(available_backends()) | {"matching", *MATCHERS})
@@ -88,6 +106,12 @@ def load_frames(source, widths: Sequence[int], decode_threads: int = 0) -> tuple
     for i, g in enumerate(frames_iter):
         if size is None:
             size = g.shape
+            if min(size) == 0:
+                raise LabelingError(f"{label}: frames have no pixels ({size[1]}x{size[0]})")
+            too_wide = [w for w in widths if w > max(size[1], STATIC_WIDTH)]
+            if too_wide:
+                raise LabelingError(f"{label}: working width {too_wide[0]} px is wider than the video ({size[1]} px); "
+                                    f"use {MIN_WIDTH}..{max(size[1], STATIC_WIDTH)}")
         elif g.shape != size:
             raise MixedFrameSizeError(f"{label}: frame {i} is {g.shape[1]}x{g.shape[0]}, the first was {size[1]}x{size[0]}")
         for out, w in zip(outs, widths):
@@ -100,6 +124,8 @@ def load_frames(source, widths: Sequence[int], decode_threads: int = 0) -> tuple
 
 def make_scorer(backend: str | FlowBackend | Any = DEFAULT_BACKEND, **options: Any):
     """The pair scorer for a backend name: dense flow backends, or "orb"/"sift"/"matching" keypoints."""
+    if isinstance(backend, str) and backend not in backend_names():
+        raise LabelingError(f"unknown labeling backend {backend!r}; choose from {', '.join(backend_names())}")
     if isinstance(backend, str) and backend in ("matching", *MATCHERS):
         detector = options.pop("detector", "orb" if backend == "matching" else backend)
         return MatchScorer(detector=detector, **options)
@@ -117,12 +143,19 @@ def label_video(
     backend_options: dict[str, Any] | None = None,
     decode_threads: int = 0,
     return_details: bool = False,
+    require_calibration: bool = False,
 ) -> Labels | tuple[Labels, PairDetails]:
     """Pseudo action labels for a video file or a sequence of frames (RGB or grey, one size).
 
     Nothing but the pixels is used: no ground truth, no camera intrinsics. `width` is the
     working width frames are resized to (default 48 for dense flow, 160 for matching).
+
+    A video in which the self-calibration finds no turn (noise, no motion, a camera that only
+    moves forward) labels every moving pair MoveForward: that is never silent, it raises
+    `CalibrationError` with ``require_calibration`` (what `nolo label` does), else warns with
+    `CalibrationWarning` and sets ``info["calibrated"] = False``.
     """
+    check_width(width)
     scorer = make_scorer(backend, **dict(backend_options or {}))
     is_match = isinstance(scorer, MatchScorer)
     if width is None:
@@ -132,6 +165,17 @@ def label_video(
     outs, (h, w), label = load_frames(source, widths, decode_threads)
     frames, small = outs[0], outs[-1]
     actions, confidence, details = label_pairs(frames, scorer, static_frames=small)
+    calibrated = details.calibration.get("turn_shift") is not None
+    if not calibrated:
+        moving = int((~details.static).sum())
+        message = (f"{label}: self-calibration failed, no pair looks like a turn ({moving} of {len(details.static)} "
+                   f"pairs show motion, turn votes {details.calibration.get('votes', 0):.2f}): every moving pair "
+                   "would be MoveForward (noise, a still camera, or a walk without turns?)")
+        if require_calibration:
+            raise CalibrationError(message)
+        import warnings
+
+        warnings.warn(message, CalibrationWarning, stacklevel=2)
     describe = scorer.describe() if is_match else scorer.backend.describe()
     counts = {ACTION_NAMES[a]: int((actions == a).sum()) for a in range(3)}
     info = {
@@ -143,6 +187,7 @@ def label_video(
         "num_frames": len(frames),
         "source": label if isinstance(source, (str, os.PathLike)) else None,
         "calibration": details.calibration,
+        "calibrated": calibrated,
         "static_pairs": int(details.static.sum()),
         "counts": counts,
         "mean_confidence": round(float(confidence.mean()), 4),
@@ -217,30 +262,46 @@ def label_dataset(
 ) -> dict[str, Any]:
     """Label every scene of a dataset folder; resumable (scenes with a valid label file are skipped).
 
-    Returns a summary: scenes labelled / skipped, and the label name.
+    A scene that cannot be labelled (an unopenable or truncated video, a failed calibration) is
+    reported on stderr and left out; the others go on. Returns a summary: the label name, the
+    scenes labelled / skipped, and ``failed``: {scene id: one-line reason}.
     """
+    import sys
+
     from tqdm import tqdm
 
     ds = Dataset(root)
     name = name or default_label_name(backend)
+    labels_path(ds.root, name)  # the name is checked before any scene is read
+    check_width(kwargs.get("width"))
     ids = ds.scene_ids(family=family, split=split)
-    done, skipped = [], []
+    done, skipped, failed = [], [], {}
     bar = tqdm(ids, desc=f"labeling ({name})", unit="scene", disable=not progress)
     for sid in bar:
-        scene = ds.scene(sid)
-        if not overwrite and labels_valid(scene.labels_path(name), scene.num_frames):
-            skipped.append(sid)
+        try:
+            scene = ds.scene(sid)
+            if not overwrite and labels_valid(scene.labels_path(name), scene.num_frames):
+                skipped.append(sid)
+                continue
+            bar.set_postfix_str(sid)
+            label_scene(scene, backend, name=name, overwrite=True, **kwargs)
+        except (LabelingError, DatasetError, VideoError) as exc:
+            failed[sid] = str(exc)
+            tqdm.write(f"error: scene {sid}: {exc}", file=sys.stderr)
             continue
-        bar.set_postfix_str(sid)
-        label_scene(scene, backend, name=name, overwrite=True, **kwargs)
         done.append(sid)
-    return {"name": name, "labelled": done, "skipped": skipped, "scenes": len(ids)}
+    return {"name": name, "labelled": done, "skipped": skipped, "failed": failed, "scenes": len(ids)}
 
 
-def video_labels_path(video: str | os.PathLike) -> Path:
-    """Where a user's video's labels go: beside it, myvideo.mp4 -> myvideo.labels.json."""
+def video_labels_path(video: str | os.PathLike, name: str | None = None) -> Path:
+    """Where a user's video's labels go: beside it, myvideo.mp4 -> myvideo.labels.json for the
+    default label set, myvideo.<name>.labels.json for any other, so label sets never overwrite
+    each other."""
     video = Path(video)
-    return video.with_name(f"{video.stem}.labels.json")
+    if name is None or name == DEFAULT_BACKEND:
+        return video.with_name(f"{video.stem}.labels.json")
+    labels_path(video.parent, name)  # a plain name
+    return video.with_name(f"{video.stem}.{name}.labels.json")
 
 
 def label_video_file(
@@ -251,10 +312,33 @@ def label_video_file(
     **kwargs: Any,
 ) -> Path:
     """Label a user's video file and write readable JSON beside it (or to `out`); returns the path."""
+    path = Path(out) if out is not None else video_labels_path(video, kwargs.get("name") or default_label_name(backend))
     labels = label_video(video, backend, **kwargs)
-    path = Path(out) if out is not None else video_labels_path(video)
     write_labels(path, labels)
     return path
+
+
+def _existing_video_labels(path: Path, name: str) -> Labels | None:
+    """The labels already at ``path`` when they are a whole, current file of set ``name`` (kept
+    unless overwrite); None when there is no file. Another set's file there is refused."""
+    if not path.exists():
+        return None
+    try:
+        labels = read_labels(path)
+    except (DatasetError, ValueError, OSError):
+        return None  # a damaged file is redone
+    if labels.name != name:
+        raise LabelingError(f"{path} holds label set {labels.name!r}, not {name!r}: pass --overwrite to replace it")
+    if labels.static is None or labels.info.get("num_frames") != len(labels.actions) + 1:
+        return None
+    return labels
+
+
+def _check_dataset_writable(root: Path) -> None:
+    from nolo.validation import check_output_dir
+
+    for sid in Dataset(root).scene_ids()[:1]:
+        check_output_dir(root / sid / "labels", "labels folder")
 
 
 def label_path(
@@ -265,30 +349,63 @@ def label_path(
     progress: bool = True,
     family: str | None = None,
     split: str | None = None,
+    require_calibration: bool = True,
     **kwargs: Any,
 ) -> dict[str, Any]:
     """What `nolo label PATH --backend B` does: a dataset folder, one scene folder, or a video file.
-    ``family`` / ``split`` keep a dataset's scenes of that family / split only.
+    ``family`` / ``split`` keep a dataset's scenes of that family / split only. A video whose
+    self-calibration fails is not labelled (`CalibrationError`; in a dataset: that scene fails)
+    unless ``require_calibration=False``.
 
-    Returns a summary dict: {"kind": "dataset"|"scene"|"video", ...}.
+    Everything is checked before any video is read: the path, the label set name, the width, the
+    backend and its options, the place the labels go. A video file's labels go beside it (see
+    `video_labels_path`) and, like a scene's, are kept unless ``overwrite``.
+
+    Returns a summary dict: {"kind": "dataset"|"scene"|"video", ...}; a dataset's has ``failed``.
     """
+    from nolo.validation import check_output_file
+
     path = Path(path)
     if not path.exists():
         raise UnreadableVideoError(f"no such video file or dataset folder: {path}")
-    is_dataset = path.is_dir() and not (path / "meta.json").is_file()
+    is_scene = path.is_dir() and (path / "meta.json").is_file()
+    is_dataset = path.is_dir() and not is_scene
     if (family or split) and not is_dataset:
         raise ValueError(f"--family and --split select scenes of a dataset folder; {path} is not one")
+    name = kwargs.pop("name", None) or default_label_name(backend)
+    labels_path(path, name)  # a plain name
+    check_width(kwargs.get("width"))
+    make_scorer(backend, **dict(kwargs.get("backend_options") or {}))  # an unknown backend or bad weights: now
+    kwargs["require_calibration"] = require_calibration
     if path.is_file():
-        out = label_video_file(path, backend, **kwargs)
-        labels = read_labels(out)
-        return {"kind": "video", "labels_path": str(out), "pairs": len(labels.actions), "counts": labels.info.get("counts")}
-    if path.is_dir() and (path / "meta.json").is_file():
-        labels = label_scene(path, backend, overwrite=overwrite, **kwargs)
+        out = video_labels_path(path, name)
+        check_output_file(out, "labels file")
+        labels = None if overwrite else _existing_video_labels(out, name)
+        skipped = labels is not None
+        if labels is None:
+            label_video_file(path, backend, out=out, name=name, **kwargs)
+            labels = read_labels(out)
+        return {"kind": "video", "labels_path": str(out), "pairs": len(labels.actions), "counts": labels.info.get("counts"),
+                "skipped": skipped}
+    if is_scene:
+        from nolo.validation import check_output_dir
+
+        check_output_dir(path / "labels", "labels folder")
+        labels = label_scene(path, backend, name=name, overwrite=overwrite, **kwargs)
         return {"kind": "scene", "labels_path": str(labels_path(path, labels.name)), "counts": labels.info.get("counts")}
     if is_dataset:
-        if (family or split) and not Dataset(path).scene_ids(family=family, split=split):
+        ds = Dataset(path)
+        if not ds.scene_ids():
+            videos = sorted(p.name for p in path.iterdir() if p.is_file() and p.suffix.lower() in VIDEO_SUFFIXES)
+            if videos:
+                raise LabelingError(f"{path} holds {len(videos)} video file(s) but no scene folders: label each video "
+                                    f"file by name, e.g. nolo label {path / videos[0]}")
+            raise LabelingError(f"{path} holds no scene folders (with a meta.json) and no video files: nothing to label")
+        if (family or split) and not ds.scene_ids(family=family, split=split):
             wanted = " ".join(f"{k} {v!r}" for k, v in (("family", family), ("split", split)) if v)
             raise ValueError(f"no scenes of {wanted} in {path}")
-        summary = label_dataset(path, backend, overwrite=overwrite, progress=progress, family=family, split=split, **kwargs)
+        _check_dataset_writable(path)
+        summary = label_dataset(path, backend, name=name, overwrite=overwrite, progress=progress, family=family,
+                                split=split, **kwargs)
         return {"kind": "dataset", **summary}
     raise UnreadableVideoError(f"not a video file, scene folder or dataset folder: {path}")

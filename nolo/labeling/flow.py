@@ -21,6 +21,7 @@ after which ``label_video(..., backend="gmflow", backend_options={"weights": ...
 from __future__ import annotations
 
 import os
+import pickle
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
@@ -104,6 +105,10 @@ class FarnebackBackend(FlowBackend):
 RAFT_MODELS = ("raft_small", "raft_large")
 
 
+class UnsafeWeightsError(ValueError, pickle.UnpicklingError):
+    """A weights file that holds pickled objects, refused by ``torch.load(weights_only=True)``."""
+
+
 def load_state_dict(path: str | os.PathLike) -> dict[str, Any]:
     """Read a weights file without executing code from it (safetensors, or torch with weights_only)."""
     path = Path(path)
@@ -118,6 +123,9 @@ def load_state_dict(path: str | os.PathLike) -> dict[str, Any]:
 
         # weights_only refuses pickled code objects: a downloaded checkpoint cannot run anything.
         state = torch.load(str(path), map_location="cpu", weights_only=True)
+    except pickle.UnpicklingError:
+        raise UnsafeWeightsError(f"weights file {path} holds more than tensors (pickled objects): refused, "
+                                 "nothing in it was run") from None
     except Exception as exc:  # noqa: BLE001 - any failure means "not a readable tensor-only weights file"
         first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
         raise ValueError(f"cannot read weights file {path} (.safetensors or a tensor-only .pt/.pth): {first}") from None
