@@ -204,7 +204,7 @@ def _jsonable(o):
 _state: dict[str, Any] = {}
 
 
-def _worker_init(progress=None, in_subprocess: bool = False) -> None:
+def _worker_init(progress=None, in_subprocess: bool = False, backends: tuple = ()) -> None:
     # torch (when a policy needs it) sets its own thread count: NoloPolicy(num_threads=1)
     if in_subprocess and sys.platform.startswith("linux"):
         # a worker gets SIGTERM when the evaluating process dies, instead of running on
@@ -215,28 +215,32 @@ def _worker_init(progress=None, in_subprocess: bool = False) -> None:
             ctypes.CDLL("libc.so.6", use_errno=True).prctl(1, int(signal.SIGTERM))  # PR_SET_PDEATHSIG
         except OSError:
             pass
+    from nolo.simulator.backends import get_backend
+
+    for backend in backends:  # a backend registered in the parent only is registered here too
+        get_backend(backend)
     _state.clear()
     _state["progress"] = progress
 
 
 def _get_sim(scene: SceneRecord):
-    from nolo.simulator.miniworld_backend import MiniWorldSimulator
+    """This worker's simulator for the scene's backend and settings (made again when they change)."""
+    from nolo.simulator.backends import make_simulator
 
     cfg = scene.simulator_config
-    key = json.dumps(asdict(cfg), sort_keys=True)
+    key = json.dumps({"backend": scene.backend, **asdict(cfg)}, sort_keys=True)
     if _state.get("sim_key") != key:
         if "sim" in _state:
             _state["sim"].close()
-        _state["sim"], _state["sim_key"] = MiniWorldSimulator(cfg), key
-        _state.pop("scene_id", None)
+        _state["sim"], _state["sim_key"] = make_simulator(scene.backend, cfg), key
     return _state["sim"]
 
 
 def _prepare_scene(sim, scene: SceneRecord) -> None:
-    from nolo.simulator.scenes import scene_from_id
+    from nolo.simulator.backends import get_backend
 
-    if getattr(sim, "spec", None) is None or sim.spec.scene_id != scene.scene_id:
-        sim.load_scene(scene_from_id(scene.scene_id))
+    if sim.spec is None or sim.spec.scene_id != scene.scene_id:
+        sim.load_scene(get_backend(scene.backend).scene(scene.scene_id))
 
 
 def _context(scene: SceneRecord, labels: str | None):
@@ -379,6 +383,14 @@ def make_policy_check(name: str, spec: dict) -> None:
         raise ValueError(f"method {name!r}: spec must be JSON-serialisable (worker processes rebuild it)") from None
 
 
+def _scene_backends(dataset_root, scene_ids: list[str]) -> tuple:
+    """The simulator backends the scenes were collected with (an unknown one fails here, before any worker starts)."""
+    from nolo.simulator.backends import get_backend
+
+    ds = Dataset(dataset_root)
+    return tuple({get_backend(ds.scene(s).backend) for s in scene_ids})
+
+
 def run_evaluation(dataset_root, methods: dict[str, Any], results_path, scene_ids: list[str],
                    protocols=PROTOCOLS, cfg: RunConfig | None = None, workers: int = 1, chunk_size: int | None = None,
                    max_episodes: int | None = None, show_progress: bool = True, sim=None) -> list[dict]:
@@ -405,6 +417,7 @@ def run_evaluation(dataset_root, methods: dict[str, Any], results_path, scene_id
     results_path.parent.mkdir(parents=True, exist_ok=True)
     repair_results(results_path)
     tasks, skipped = plan_tasks(dataset_root, methods, results_path, scene_ids, protocols, cfg, chunk_size, max_episodes)
+    backends = _scene_backends(dataset_root, scene_ids)
     total = skipped + sum(len(ids) for t in tasks for ids in t["episodes"].values())
     bar = tqdm(total=total, initial=skipped, desc="evaluate", unit="ep", disable=not show_progress)
     try:
@@ -420,7 +433,7 @@ def run_evaluation(dataset_root, methods: dict[str, Any], results_path, scene_id
             ctx = mp.get_context("spawn")
             progress = ctx.Queue()
             with ProcessPoolExecutor(max_workers=min(workers, len(tasks) or 1), mp_context=ctx,
-                                     initializer=_worker_init, initargs=(progress, True)) as pool:
+                                     initializer=_worker_init, initargs=(progress, True, backends)) as pool:
                 futures = [pool.submit(run_chunk, t) for t in tasks]
                 pending = set(futures)
                 while pending:
