@@ -254,6 +254,33 @@ def benchmark(
     typer.echo(f"tables: {result['markdown']}")
 
 
+@app.command()
+def serve(
+    target: str = typer.Argument(..., help="A run folder or .nolo bundle, or a method spec KIND[:key=value,...] (random, topological, import:factory=...)."),
+    host: str = typer.Option("127.0.0.1", help="Address to listen on; anything but loopback needs a token."),
+    port: int = typer.Option(8765, help="TCP port (0: any free port)."),
+    token: str | None = typer.Option(None, envvar="NOLO_TOKEN", help="Bearer token clients must send (env NOLO_TOKEN)."),
+    max_message_mb: float = typer.Option(64.0, help="Largest message answered, in MiB (twice that closes the connection)."),
+    workers: int = typer.Option(2, help="Threads running decoding and the policy."),
+    max_sessions: int = typer.Option(64, help="Sessions held at once."),
+    session_ttl: float = typer.Option(600.0, help="Seconds an idle session is kept."),
+    device: str | None = typer.Option(None, help="torch device of a NOLO policy (cpu, cuda)."),
+) -> None:
+    """Serve a navigator over a websocket (msgpack messages; docs/serving.md)."""
+    from nolo.serving.server import serve as run_server
+
+    kwargs = {"device": device} if device else {}
+
+    def ready(bound: int) -> None:
+        typer.echo(f"serving {target} on ws://{host}:{bound} (GET /healthz){' with a token' if token else ''}")
+
+    try:
+        run_server(target, host=host, port=port, token=token, max_message_bytes=int(max_message_mb * 2**20),
+                   workers=workers, max_sessions=max_sessions, session_ttl=session_ttl, ready=ready, **kwargs)
+    except (ValueError, OSError) as exc:
+        _fail(str(exc))
+
+
 def main() -> None:
     try:
         app()
