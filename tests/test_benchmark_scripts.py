@@ -1,4 +1,4 @@
-"""The analysis scripts in benchmarks/ that README numbers come from: they run on a small
+"""The analysis scripts in benchmarks/probes/ that README numbers come from: they run on a small
 dataset and print the tables they promise, and bad arguments get one-line errors."""
 
 import subprocess
@@ -10,7 +10,7 @@ import torch
 
 from tests.helpers.tiny_runs import make_tiny_run
 
-BENCH = Path(__file__).parent.parent / "benchmarks"
+BENCH = Path(__file__).parent.parent / "benchmarks" / "probes"
 torch.set_num_threads(1)
 
 

@@ -257,7 +257,7 @@ def test_stop_detection_script_scores_a_view_head(tiny_ds, tmp_path):
     extra = " train.labels=ground_truth train.steps=2 train.family=apartments"
     train("cpu", tiny_ds, tmp_path / "view", TINY_OVERRIDES + extra + " model.termination_from=view")
     train("cpu", tiny_ds, tmp_path / "state", TINY_OVERRIDES + extra)
-    script = Path(__file__).parent.parent / "benchmarks" / "stop_detection.py"
+    script = Path(__file__).parent.parent / "benchmarks" / "probes" / "stop_detection.py"
     run = lambda name: subprocess.run([sys.executable, str(script), str(tmp_path / name), str(tiny_ds), "--split", "train"],  # noqa: E731
                                       capture_output=True, text=True, timeout=300)
     out = run("view")

@@ -1,6 +1,6 @@
 """Would a STOP fire in the right places? A view termination head scored on the test goals.
 
-    .venv/bin/python benchmarks/stop_detection.py RUN_DIR DATASET [--family apartments]
+    .venv/bin/python benchmarks/probes/stop_detection.py RUN_DIR DATASET [--family apartments]
         [--split unseen_room] [--max-scenes N]
 
 For a run trained with ``model.termination_from=view`` (the head reads only the goal and the
@@ -27,11 +27,9 @@ import torch
 import torch.nn.functional as F
 from scipy.stats import rankdata
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-
-from nolo.data.dataset import Dataset  # noqa: E402
-from nolo.model.encoders import build_goal_encoder, encode_frames, resize_frames  # noqa: E402
-from nolo.training.trainer import load_policy  # noqa: E402
+from nolo.data.dataset import Dataset
+from nolo.model.encoders import build_goal_encoder, encode_frames, resize_frames
+from nolo.training.trainer import load_policy
 
 
 def roc_auc(positive: np.ndarray, score: np.ndarray) -> float:

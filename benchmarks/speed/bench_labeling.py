@@ -1,7 +1,7 @@
 """Pseudo action labeling against ground truth: accuracy (overall, per scene, confusion) and speed.
 
-    .venv/bin/python benchmarks/bench_labeling.py DATASET_DIR [--backends dis farneback orb] [--sizes 0 128]
-    .venv/bin/python benchmarks/bench_labeling.py --miniworld-demo 3          # no dataset needed
+    .venv/bin/python benchmarks/speed/bench_labeling.py DATASET_DIR [--backends dis farneback orb] [--sizes 0 128]
+    .venv/bin/python benchmarks/speed/bench_labeling.py --miniworld-demo 3          # no dataset needed
 
 Ground truth is read here only, after labeling, to score the labels: the labeler never sees it.
 Speed is pairs per second on one core (OpenCV, FFmpeg and torch limited to one thread),
@@ -47,7 +47,7 @@ def dataset_scenes(root: Path, limit: int | None) -> list[Scene]:
 
 def demo_scenes(n: int, size: int, steps: int, folder: Path) -> list[Scene]:
     """Render MiniWorld rollouts with the collector's rule, store them as MP4 (cached by name)."""
-    from nolo.labeling.demo import DEMO_ENVS, rollout
+    from nolo.labeling.miniworld_walks import DEMO_ENVS, rollout
 
     folder.mkdir(parents=True, exist_ok=True)
     out = []

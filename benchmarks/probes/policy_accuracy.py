@@ -1,6 +1,6 @@
 """Offline action accuracy of a trained policy on hindsight samples of any split.
 
-    .venv/bin/python benchmarks/policy_accuracy.py RUN_DIR DATASET [--split unseen_room] [--batches 8]
+    .venv/bin/python benchmarks/probes/policy_accuracy.py RUN_DIR DATASET [--split unseen_room] [--batches 8]
         [--hide-observed W] [--shuffle-goals]
 
 Samples are built exactly as in training (goal = a frame of the video, observations = the

@@ -1,6 +1,6 @@
 """How much does a hindsight goal tell about the pseudo action? A probe of the data, not of VN-Bert.
 
-    .venv/bin/python benchmarks/goal_information.py DATASET [--family apartments] [--labels dis]
+    .venv/bin/python benchmarks/probes/goal_information.py DATASET [--family apartments] [--labels dis]
         [--goal-steps 1-5 1-30] [--train-split train] [--test-split unseen_room] [--semantic]
 
 Training samples pair each observation with a goal frame of the same video 1 .. ``horizon``

@@ -1,8 +1,8 @@
 """Simulator and collection speed on this machine.
 
-    python benchmarks/bench_simulator.py                    # steps/s, 96/128/224 px, both families
-    python benchmarks/bench_simulator.py --collect 6        # + collect 6 scenes per family at 224 px, 2 workers
-    python benchmarks/bench_simulator.py --collect all      # + the full 165-scene collection (the 45-minute target)
+    python benchmarks/speed/bench_simulator.py                    # steps/s, 96/128/224 px, both families
+    python benchmarks/speed/bench_simulator.py --collect 6        # + collect 6 scenes per family at 224 px, 2 workers
+    python benchmarks/speed/bench_simulator.py --collect all      # + the full 165-scene collection (the 45-minute target)
 
 Steps/s include rendering and the occlusion-aware visibility of every target (what the
 collector and the evaluator pay per step); "render only" is MiniWorld's plain render_obs.

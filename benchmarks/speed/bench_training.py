@@ -1,7 +1,7 @@
 """Training throughput, peak memory and per-step policy latency of VN-Bert on this machine.
 
-    .venv/bin/python benchmarks/bench_training.py                 # everything, a few minutes
-    .venv/bin/python benchmarks/bench_training.py --quick         # fewer steps and lengths
+    .venv/bin/python benchmarks/speed/bench_training.py                 # everything, a few minutes
+    .venv/bin/python benchmarks/speed/bench_training.py --quick         # fewer steps and lengths
 
 Training: a full update (context encoding, 30-step unroll, all losses, backward, AdamW, Polyak)
 on synthetic inputs of the preset's shapes, each preset in its own process so that its peak

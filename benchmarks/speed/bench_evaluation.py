@@ -1,8 +1,8 @@
 """Evaluation speed on this machine: simulator steps per second with each policy, worker
 scaling, and NoloPolicy's look-once context encoding (cold reset vs cached reset vs one act).
 
-    .venv/bin/python benchmarks/bench_evaluation.py               # about 2-4 minutes on 2 cores
-    .venv/bin/python benchmarks/bench_evaluation.py --steps 50 --episodes 2 --frames 200
+    .venv/bin/python benchmarks/speed/bench_evaluation.py               # about 2-4 minutes on 2 cores
+    .venv/bin/python benchmarks/speed/bench_evaluation.py --steps 50 --episodes 2 --frames 200
 
 One apartment scene is collected into a temporary folder at --resolution; each method runs
 the same episodes (both start protocols) with a budget of --steps steps. The NOLO policy is

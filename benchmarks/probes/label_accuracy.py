@@ -1,6 +1,6 @@
 """Accuracy of the pseudo labels already written into a dataset (by `nolo label`), per family and scene.
 
-    python benchmarks/label_accuracy.py DATASET [--name dis]
+    python benchmarks/probes/label_accuracy.py DATASET [--name dis]
 
 Reads labels/<name>.json of every scene and compares with the simulator's true actions.
 """

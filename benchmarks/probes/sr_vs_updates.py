@@ -1,6 +1,6 @@
 """Success rate against training length, from evaluation results files.
 
-    .venv/bin/python benchmarks/sr_vs_updates.py --out sr_vs_updates.png \
+    .venv/bin/python benchmarks/probes/sr_vs_updates.py --out sr_vs_updates.png \
         --point NOLO:1500:bench/results/apartments/results.jsonl:NOLO \
         --point NOLO:5000:eval-nolo-5k/results.jsonl \
         --baseline Random:bench/results/apartments/results.jsonl
