@@ -119,7 +119,7 @@ def render_miniworld(actions=RENDERED_ACTIONS, size: int = 96):
     import os
 
     os.environ.setdefault("PYGLET_HEADLESS", "1")
-    from nolo.labeling.demo import make_env
+    from nolo.labeling.miniworld_walks import make_env
 
     env = make_env("OneRoom", size=size, fov_y=85.0, pitch=-8.0)
     try:
