@@ -162,15 +162,20 @@ def sample_episodes(records: list[dict], count: int) -> list[dict]:
     return picked[:count]
 
 
-def episode_map(rec: dict, dataset_root, path: Path) -> None:
+def episode_map(rec: dict, dataset_root, path: Path) -> bool:
+    """Draw an episode's path on its scene's floor plan; False (nothing drawn) for a scene whose
+    backend has no floor plan to draw (only the embedded MiniWorld scenes have one)."""
     from nolo.data.dataset import Dataset
-    from nolo.simulator.scenes import scene_from_id
+    from nolo.simulator.backends import DEFAULT_BACKEND, get_backend
+    from nolo.simulator.scenes import SceneSpec
     from nolo.simulator.topdown import MapPath, save_map
 
-    spec = scene_from_id(rec["scene_id"])
+    scene = Dataset(dataset_root).scene(rec["scene_id"]) if dataset_root is not None else None
+    spec = get_backend(scene.backend if scene is not None else DEFAULT_BACKEND).scene(rec["scene_id"])
+    if not isinstance(spec, SceneSpec):
+        return False
     paths = []
-    if dataset_root is not None:
-        scene = Dataset(dataset_root).scene(rec["scene_id"])
+    if scene is not None:
         paths.append(MapPath(scene.poses, "context video", "#9a9a9a", 1.0, mark_start=False, mark_end=False))
     outcome = "success" if rec["success"] else "failure"
     paths.append(MapPath(np.asarray(rec["path"]), f"{rec['method']} ({outcome}, {int(rec['tl'])} steps)",
@@ -178,6 +183,7 @@ def episode_map(rec: dict, dataset_root, path: Path) -> None:
     category = spec.objects[rec["object_id"]].category
     save_map(spec, path, paths, highlight=rec["object_id"],
              title=f"{rec['episode_id']}: {rec['method']}, goal {category} (dashed ring: 1 m)")
+    return True
 
 
 def _html_table(header: list[str], rows: list[list[str]]) -> str:
@@ -218,7 +224,8 @@ def write_report(records: list[dict], out_dir, dataset_root=None, maps: int = 6,
         figures = []
         for rec in sample_episodes(recs, maps):
             name = f"{rec['episode_id']}__{rec['method']}-s{rec['seed']}.png"
-            episode_map(rec, dataset_root, d / "maps" / name)
+            if not episode_map(rec, dataset_root, d / "maps" / name):
+                continue
             figures.append((f"{setting}/maps/{name}", f"{rec['episode_id']} — {rec['method']} (seed {rec['seed']}): "
                             f"{'success' if rec['success'] else 'failure'}, SPL {100 * rec['spl']:.1f} %, "
                             f"{int(rec['tl'])} steps, NE {rec['ne']:.2f} m"))
