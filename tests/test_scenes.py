@@ -70,3 +70,24 @@ def test_target_categories_are_many_and_used():
     assert len({c[0] for c in TARGET_CATEGORIES}) >= 12
     used = {o.category for t in range(1, 16) for o in generate_scene("apartments", t, 1).targets}
     assert len(used) >= 12
+
+
+def test_a_family_is_added_in_one_place(monkeypatch):
+    """One FamilySpec in FAMILY_SPECS gives ids, parsing, splits and generation."""
+    import dataclasses
+
+    from nolo.simulator import scenes
+
+    cottages = dataclasses.replace(scenes.FAMILY_SPECS["apartments"], name="cottages", topologies=4, layouts=2,
+                                   train_topologies=3, train_layouts=1, id_format="cottages-{topology}-{layout}",
+                                   id_pattern=r"cottages-(?P<topology>\d+)-(?P<layout>\d+)")
+    monkeypatch.setitem(scenes.FAMILY_SPECS, "cottages", cottages)
+    assert split_scenes("cottages", "all") == [(t, lay) for t in range(1, 5) for lay in (1, 2)]
+    assert split_scenes("cottages", "train") == [(1, 1), (2, 1), (3, 1)]
+    assert split_scenes("cottages", "unseen_layout") == [(1, 2), (2, 2), (3, 2)]
+    assert split_scenes("cottages", "unseen_room") == [(4, 1), (4, 2)]
+    assert parse_scene_id(scene_id("cottages", 4, 2)) == ("cottages", 4, 2)
+    spec = generate_scene("cottages", 4, 2)
+    assert spec.scene_id == "cottages-4-2" and spec.split == "unseen_room" and len(spec.targets) >= 8
+    with pytest.raises(ValueError, match="topology must be in 1..4"):
+        generate_scene("cottages", 5, 1)

@@ -1,11 +1,13 @@
 """Procedural house scenes: pure data, a function of (family, topology, layout).
 
-Two families mirror the paper's two benchmarks:
+A topology fixes rooms, walls, doorways, textures and furniture; a layout fixes where the
+target objects stand. Everything that differs between families (counts, split rule, id
+format, floor plan, palette, object counts) is one ``FamilySpec`` in ``FAMILY_SPECS``; a
+family is added there and nowhere else. Two families mirror the paper's two benchmarks:
 
-* ``apartments`` (like RoboTHOR): 15 room topologies x 5 object layouts. A topology fixes
-  rooms, walls, doorways, textures and furniture; a layout fixes where the target objects
-  stand. Splits as in the paper: train = topologies 1-12 x layouts 1-4, unseen layout =
-  topologies 1-12 x layout 5, unseen room = topologies 13-15 x layouts 1-5.
+* ``apartments`` (like RoboTHOR): 15 room topologies x 5 object layouts. Splits as in the
+  paper: train = topologies 1-12 x layouts 1-4, unseen layout = topologies 1-12 x layout 5,
+  unseen room = topologies 13-15 x layouts 1-5.
 * ``buildings`` (like Habitat / MP3D): 90 larger scenes (a corridor with 6-10 rooms off it),
   with their own palette of textures and furniture; scenes 1-70 train, 71-90 test.
 
@@ -18,18 +20,13 @@ from __future__ import annotations
 
 import hashlib
 import math
+import re
+from collections.abc import Callable, Mapping
 from dataclasses import asdict, dataclass, field
 from functools import cache
 from pathlib import Path
 
 import numpy as np
-
-FAMILIES = ("apartments", "buildings")
-
-SPLITS = {
-    "apartments": ("train", "unseen_layout", "unseen_room"),
-    "buildings": ("train", "test"),
-}
 
 WALL_HEIGHT = 2.5
 DOOR_WIDTH = 1.0
@@ -126,47 +123,92 @@ class SceneSpec:
         return asdict(self)
 
 
+# --------------------------------------------------------------------------- families
+
+
+@dataclass(frozen=True)
+class FamilySpec:
+    """One scene family: how many scenes, how they split, how they are named and built.
+
+    Topologies 1..``train_topologies`` with layouts 1..``train_layouts`` are the train split;
+    the other layouts of those topologies are ``held_out_layout_split`` (None: there are none)
+    and every layout of the later topologies is ``held_out_topology_split``.
+    """
+
+    name: str
+    topologies: int
+    layouts: int  # per topology
+    train_topologies: int
+    train_layouts: int
+    held_out_topology_split: str
+    held_out_layout_split: str | None
+    id_format: str  # str.format of topology= and layout=
+    id_pattern: str  # a regex of the id with the groups "topology" and optionally "layout"
+    plan: Callable[[np.random.Generator], _Plan]  # the floor plan of a topology
+    palette: Mapping[str, tuple]  # wall / floor / ceil textures and furniture (name, kind, asset, height)
+    furniture: tuple[int, int]  # pieces per topology: rng.integers(low, high), high excluded
+    targets: tuple[int, int]  # targets per layout, likewise
+
+    @property
+    def splits(self) -> tuple[str, ...]:
+        held_out_layout = (self.held_out_layout_split,) if self.held_out_layout_split else ()
+        return ("train", *held_out_layout, self.held_out_topology_split)
+
+    def split_of(self, topology: int, layout: int) -> str:
+        if topology > self.train_topologies:
+            return self.held_out_topology_split
+        if layout > self.train_layouts and self.held_out_layout_split:
+            return self.held_out_layout_split
+        return "train"
+
+    def scene_id(self, topology: int, layout: int) -> str:
+        return self.id_format.format(topology=topology, layout=layout)
+
+    def parse(self, sid: str) -> tuple[int, int] | None:
+        """(topology, layout) of one of this family's ids, or None."""
+        m = re.fullmatch(self.id_pattern, sid)
+        if m is None:
+            return None
+        return int(m["topology"]), int(m.groupdict().get("layout") or 1)
+
+    def scenes(self) -> list[tuple[int, int]]:
+        """Every (topology, layout) pair, in order."""
+        return [(t, lay) for t in range(1, self.topologies + 1) for lay in range(1, self.layouts + 1)]
+
+
+def family_spec(family: str) -> FamilySpec:
+    try:
+        return FAMILY_SPECS[family]
+    except KeyError:
+        raise ValueError(f"unknown scene family {family!r}; choose from {', '.join(FAMILY_SPECS)}") from None
+
+
 # --------------------------------------------------------------------------- ids and splits
 
 
 def scene_id(family: str, topology: int, layout: int) -> str:
-    if family == "apartments":
-        return f"apartments-t{topology:02d}-l{layout}"
-    return f"buildings-{topology:03d}"
+    return family_spec(family).scene_id(topology, layout)
 
 
 def parse_scene_id(sid: str) -> tuple[str, int, int]:
-    try:
-        family, rest = sid.split("-", 1)
-        if family == "apartments":
-            topo, lay = rest.split("-")
-            return family, int(topo[1:]), int(lay[1:])
-        if family == "buildings":
-            return family, int(rest), 1
-    except ValueError:
-        pass
-    raise ValueError(f"not a scene id: {sid!r} (expected e.g. apartments-t03-l2 or buildings-017)")
+    for fam in FAMILY_SPECS.values():
+        parsed = fam.parse(sid)
+        if parsed is not None:
+            return (fam.name, *parsed)
+    examples = " or ".join(f.scene_id(3, 2) for f in FAMILY_SPECS.values())
+    raise ValueError(f"not a scene id: {sid!r} (expected e.g. {examples})")
 
 
 def split_of(family: str, topology: int, layout: int) -> str:
-    if family == "apartments":
-        if topology >= 13:
-            return "unseen_room"
-        return "unseen_layout" if layout == 5 else "train"
-    return "train" if topology <= 70 else "test"
+    return family_spec(family).split_of(topology, layout)
 
 
 def split_scenes(family: str, split: str) -> list[tuple[int, int]]:
     """(topology, layout) pairs of a split, in order."""
-    if family not in FAMILIES:
-        raise ValueError(f"unknown scene family {family!r}; choose from {', '.join(FAMILIES)}")
-    if split not in SPLITS[family] and split != "all":
-        raise ValueError(f"unknown split {split!r} for {family}; choose from {', '.join(SPLITS[family] + ('all',))}")
-    if family == "apartments":
-        pairs = [(topo, lay) for topo in range(1, 16) for lay in range(1, 6)]
-    else:
-        pairs = [(t, 1) for t in range(1, 91)]
-    return [p for p in pairs if split == "all" or split_of(family, *p) == split]
+    fam = family_spec(family)
+    if split not in fam.splits and split != "all":
+        raise ValueError(f"unknown split {split!r} for {family}; choose from {', '.join(fam.splits + ('all',))}")
+    return [p for p in fam.scenes() if split == "all" or fam.split_of(*p) == split]
 
 
 # --------------------------------------------------------------------------- assets
@@ -188,21 +230,6 @@ TARGET_CATEGORIES: tuple[tuple[str, str, str, float], ...] = (
     ("purple_box", "box", "purple", 0.55),
     ("painting", "frame", "", 0.8),
 )
-
-PALETTES = {
-    "apartments": {
-        "wall": ("drywall", "stucco", "wood_planks", "wood", "marble"),
-        "floor": ("wood", "wood_planks", "floor_tiles_white", "marble", "cardboard"),
-        "ceil": ("ceiling_tiles",),
-        "furniture": (("office_desk", "mesh", "office_desk", 0.8), ("cabinet", "box", "grey", 0.8)),
-    },
-    "buildings": {
-        "wall": ("brick_wall", "cinder_blocks", "concrete", "metal_grill", "rock"),
-        "floor": ("concrete_tiles", "floor_tiles_bw", "asphalt", "concrete", "grass"),
-        "ceil": ("ceiling_tile_noborder",),
-        "furniture": (("indoor_tree", "mesh", "tree", 1.2), ("crate", "box", "yellow", 0.9)),
-    },
-}
 
 
 def miniworld_asset_dir() -> Path:
@@ -422,20 +449,70 @@ def _wall_spot(rng, rect, plan, width, taken_walls):
     return None
 
 
+# --------------------------------------------------------------------------- the families
+
+FAMILY_SPECS: dict[str, FamilySpec] = {
+    f.name: f
+    for f in (
+        FamilySpec(
+            name="apartments",  # like RoboTHOR
+            topologies=15,
+            layouts=5,
+            train_topologies=12,
+            train_layouts=4,
+            held_out_topology_split="unseen_room",
+            held_out_layout_split="unseen_layout",
+            id_format="apartments-t{topology:02d}-l{layout}",
+            id_pattern=r"apartments-t(?P<topology>\d+)-l(?P<layout>\d+)",
+            plan=_apartment_plan,
+            palette={
+                "wall": ("drywall", "stucco", "wood_planks", "wood", "marble"),
+                "floor": ("wood", "wood_planks", "floor_tiles_white", "marble", "cardboard"),
+                "ceil": ("ceiling_tiles",),
+                "furniture": (("office_desk", "mesh", "office_desk", 0.8), ("cabinet", "box", "grey", 0.8)),
+            },
+            furniture=(2, 5),
+            targets=(9, 13),
+        ),
+        FamilySpec(
+            name="buildings",  # like Habitat / MP3D
+            topologies=90,
+            layouts=1,
+            train_topologies=70,
+            train_layouts=1,
+            held_out_topology_split="test",
+            held_out_layout_split=None,
+            id_format="buildings-{topology:03d}",
+            id_pattern=r"buildings-(?P<topology>\d+)",
+            plan=_building_plan,
+            palette={
+                "wall": ("brick_wall", "cinder_blocks", "concrete", "metal_grill", "rock"),
+                "floor": ("concrete_tiles", "floor_tiles_bw", "asphalt", "concrete", "grass"),
+                "ceil": ("ceiling_tile_noborder",),
+                "furniture": (("indoor_tree", "mesh", "tree", 1.2), ("crate", "box", "yellow", 0.9)),
+            },
+            furniture=(5, 10),
+            targets=(12, 16),
+        ),
+    )
+}
+
+FAMILIES = tuple(FAMILY_SPECS)
+SPLITS = {name: f.splits for name, f in FAMILY_SPECS.items()}
+PALETTES = {name: f.palette for name, f in FAMILY_SPECS.items()}
+
+
 def generate_scene(family: str, topology: int, layout: int = 1) -> SceneSpec:
     """The scene of a (family, topology, layout): the same result on every run and machine."""
-    if family not in FAMILIES:
-        raise ValueError(f"unknown scene family {family!r}; choose from {', '.join(FAMILIES)}")
-    n_topologies = 15 if family == "apartments" else 90
-    n_layouts = 5 if family == "apartments" else 1
-    if not 1 <= topology <= n_topologies:
-        raise ValueError(f"{family} topology must be in 1..{n_topologies}, got {topology}")
-    if not 1 <= layout <= n_layouts:
-        raise ValueError(f"{family} layout must be in 1..{n_layouts}, got {layout}")
+    fam = family_spec(family)
+    if not 1 <= topology <= fam.topologies:
+        raise ValueError(f"{family} topology must be in 1..{fam.topologies}, got {topology}")
+    if not 1 <= layout <= fam.layouts:
+        raise ValueError(f"{family} layout must be in 1..{fam.layouts}, got {layout}")
 
-    palette = PALETTES[family]
+    palette = fam.palette
     trng = _rng("topology", family, topology)
-    plan = _apartment_plan(trng) if family == "apartments" else _building_plan(trng)
+    plan = fam.plan(trng)
     rooms = tuple(
         RoomSpec(
             *map(float, r),
@@ -451,7 +528,7 @@ def generate_scene(family: str, topology: int, layout: int = 1) -> SceneSpec:
     # furniture belongs to the topology: the same in every layout
     furniture_specs = []
     taken: list[tuple[float, float, float]] = []
-    n_furniture = int(trng.integers(2, 5)) if family == "apartments" else int(trng.integers(5, 10))
+    n_furniture = int(trng.integers(*fam.furniture))
     for _ in range(n_furniture):
         name, kind, asset, h = palette["furniture"][int(trng.integers(len(palette["furniture"])))]
         radius = object_radius(kind, asset, h)
@@ -464,7 +541,7 @@ def generate_scene(family: str, topology: int, layout: int = 1) -> SceneSpec:
 
     # targets belong to the layout
     lrng = _rng("layout", family, topology, layout)
-    n_targets = int(lrng.integers(9, 13)) if family == "apartments" else int(lrng.integers(12, 16))
+    n_targets = int(lrng.integers(*fam.targets))
     floor_cats = [c for c in TARGET_CATEGORIES if c[1] != "frame"]
     picks = list(lrng.permutation(len(floor_cats)))
     n_paintings = n_targets - min(n_targets - 1, len(floor_cats))
@@ -506,7 +583,7 @@ def generate_scene(family: str, topology: int, layout: int = 1) -> SceneSpec:
         rooms=rooms,
         doors=tuple(plan.doors),
         objects=tuple(objects),
-        split=split_of(family, topology, layout),
+        split=fam.split_of(topology, layout),
     )
 
 
