@@ -190,5 +190,153 @@ def check_run_weights(run_dir: str | os.PathLike) -> None:
             check_safetensors(ckpt / name, "checkpoint file")
 
 
-__all__ = ["EXIT_BAD_INPUT", "EXIT_SOME_ITEMS_FAILED", "InputError", "check_frames", "check_input_file", "check_int",
-           "check_name", "check_output_dir", "check_output_file", "check_run_weights", "check_safetensors", "read_image"]
+
+# ----------------------------------------------------------------------------- evaluation methods
+
+# spec keys that may differ between the seeds of one method
+_SEED_KEYS = ("run_dir", "seed")
+
+
+def _method_core(spec: dict) -> dict:
+    return {k: v for k, v in spec.items() if k not in _SEED_KEYS}
+
+
+def method_seeds(methods: dict[str, list[dict]]) -> set[tuple[str, int]]:
+    """The (name, seed) pairs an evaluation of ``methods`` (normalised: {name: [spec, ...]}) runs."""
+    return {(name, int(spec.get("seed", i))) for name, specs in methods.items() for i, spec in enumerate(specs)}
+
+
+def check_method_seeds(methods: dict[str, list[dict]]) -> None:
+    """A name given several times names seeds of one method: the same kind and settings, only
+    run_dir or seed differ, and no seed or run folder twice."""
+    for name, specs in methods.items():
+        cores = [_method_core(s) for s in specs]
+        for core in cores[1:]:
+            if core != cores[0]:
+                raise InputError(f"method {name!r} is given as two different methods, {specs[0]} and "
+                                 f"{specs[cores.index(core)]}: a name repeated means seeds of one method; use two names")
+        seeds = [int(s.get("seed", i)) for i, s in enumerate(specs)]
+        if len(set(seeds)) < len(seeds):
+            raise InputError(f"method {name!r} lists seed {max(seeds, key=seeds.count)} twice")
+        runs = [str(Path(s["run_dir"]).resolve()) for s in specs if "run_dir" in s]
+        if len(set(runs)) < len(runs):
+            raise InputError(f"method {name!r} lists run_dir {max(runs, key=runs.count)} twice: one trained run is one seed")
+
+
+def check_method_arguments(name: str, spec: dict) -> None:
+    """Every key of a built-in policy's spec is an argument of its constructor; a NOLO run folder
+    has a whole checkpoint."""
+    import inspect
+
+    kind = spec.get("kind")
+    if kind == "nolo":
+        from nolo.training.checkpoint import checkpoint_dir
+
+        run_dir = spec.get("run_dir")
+        if run_dir is None or checkpoint_dir(run_dir) is None:
+            raise InputError(f"method {name!r}: run_dir {run_dir!r} has no complete checkpoint (train it first)")
+        check_run_weights(run_dir)
+    if kind == "random":
+        from nolo.evaluation.policies import RandomPolicy as cls
+    elif kind == "nolo":
+        from nolo.serving.policy import NoloPolicy as cls
+    elif kind == "topological":
+        from nolo.evaluation.baselines import TopologicalPolicy as cls
+    elif kind == "lmm":
+        from nolo.evaluation.lmm import LMMPolicy as cls
+    else:
+        return
+    params = inspect.signature(cls).parameters
+    if any(p.kind is inspect.Parameter.VAR_KEYWORD for p in params.values()):
+        return
+    unknown = [k for k in spec if k not in ("kind", "labels") and k not in params]
+    if unknown:
+        raise InputError(f"method {name!r}: a {kind!r} policy has no argument {unknown[0]!r}; it takes {', '.join(params)}")
+
+
+def check_evaluation(methods: dict[str, list[dict]], dataset_root, scene_ids: list[str], results_path) -> None:
+    """What `evaluate` checks before it writes anything: the methods' seeds and arguments, the
+    context labels each method needs in every scene, and that the results file holds no other
+    method under one of these names."""
+    from nolo.data.dataset import Dataset
+    from nolo.evaluation.policies import labels_for
+
+    check_method_seeds(methods)
+    ds = Dataset(dataset_root)
+    for name, specs in methods.items():
+        for spec in specs:
+            check_method_arguments(name, spec)
+            labels = labels_for(spec)
+            if labels and labels != "ground_truth":
+                check_name(f"labels of method {name!r}", labels)
+                missing = [sid for sid in scene_ids if not ds.scene(sid).has_labels(labels)]
+                if missing:
+                    raise InputError(f"method {name!r} needs labels {labels!r}, missing in {len(missing)} of "
+                                     f"{len(scene_ids)} scenes, e.g. {missing[0]} (run `nolo label --name {labels}`)")
+    check_results_compatible(results_path, methods)
+
+
+def check_results_compatible(results_path, methods: dict[str, list[dict]]) -> None:
+    """A results file already holding a name with another method (kind or settings), or the same
+    seed with another run, is refused: results are never merged across methods."""
+    from nolo.evaluation.runner import read_results
+
+    try:
+        existing = read_results(results_path)
+    except ValueError:
+        return  # a damaged file is reported by the runner
+    held: dict[tuple[str, int], dict] = {}
+    for rec in existing:
+        held.setdefault((rec.get("method"), int(rec.get("seed", 0))), rec.get("spec") or {})
+    for name, specs in methods.items():
+        for i, spec in enumerate(specs):
+            seed = int(spec.get("seed", i))
+            for (old_name, old_seed), old in held.items():
+                if old_name != name:
+                    continue
+                if (old_seed == seed and old != spec) or _method_core(old) != _method_core(spec):
+                    raise InputError(f"{results_path} already holds method {name!r} seed {old_seed} as {old}, not {spec}: "
+                                     "rename the method or use another output folder")
+
+
+
+# ----------------------------------------------------------------------------- training
+
+
+def check_training(preset: str, dataset_root, run_dir, overrides: list[str] | None = None) -> None:
+    """What `nolo train` checks before the run folder is made or a feature encoded: the config,
+    the dataset and its scenes of the training (and evaluation) split, the label set in every one
+    of them, a writable run folder and, when it resumes, whole checkpoint weights."""
+    from nolo.data.dataset import Dataset
+    from nolo.training.checkpoint import check_config, read_config
+    from nolo.training.config import apply_overrides, make_config
+
+    if preset == "resume":
+        cfg = read_config(run_dir)
+        if overrides:
+            cfg = apply_overrides(cfg, overrides)
+    else:
+        cfg = make_config(preset, overrides)
+    cfg.validate()
+    check_output_dir(run_dir, "--run")
+    check_run_weights(run_dir)
+    check_config(run_dir, cfg)
+    t = cfg.train
+    ds = Dataset(dataset_root)
+    for split in (t.split, t.eval_split):
+        if split is None:
+            continue
+        scenes = ds.scene_ids(family=t.family, split=split)
+        if not scenes:
+            raise InputError(f"no scenes with split={split!r} family={t.family!r} in {dataset_root}")
+        if t.labels != "ground_truth":
+            check_name("train.labels", t.labels)
+            missing = [sid for sid in scenes if not ds.scene(sid).has_labels(t.labels)]
+            if missing:
+                raise InputError(f"labels {t.labels!r} missing in {len(missing)} of {len(scenes)} {split} scenes, "
+                                 f"e.g. {missing[0]} (run `nolo label {dataset_root} --name {t.labels}`)")
+
+
+__all__ = ["EXIT_BAD_INPUT", "EXIT_SOME_ITEMS_FAILED", "InputError", "check_evaluation", "check_frames", "check_input_file",
+           "check_int", "check_method_arguments", "check_method_seeds", "check_name", "check_output_dir", "check_output_file",
+           "check_results_compatible", "check_run_weights", "check_safetensors", "check_training", "method_seeds", "read_image"]

@@ -123,8 +123,18 @@ def evaluate(
     Example: {"random": {"kind": "random"}, "nolo": [{"kind": "nolo", "run_dir": "runs/s0"},
     {"kind": "nolo", "run_dir": "runs/s1"}], "topological": {"kind": "topological"}}.
     protocol: "random", "trajectory" or "both". success: "visible" (paper) or "stop".
+    Everything is checked before the results folder is made (nolo/validation.py): a name given
+    twice names seeds of one method, and a results folder holding another method under one of
+    these names is refused; the report shows only the (method, seed) pairs of this call.
     Returns {"results": path, "index": path, "episodes": n, "scenes": [...]}.
     """
+    from nolo.validation import check_evaluation, check_int, check_output_dir, method_seeds
+
+    check_int("max_steps", max_steps, 1)
+    check_int("max_episodes", max_episodes, 1)
+    check_int("workers", workers, 1)
+    check_output_dir(out_dir, "results folder")
+    methods = normalise_methods(methods)
     if protocol == "both":
         protocols = PROTOCOLS
     elif protocol in PROTOCOLS:
@@ -132,6 +142,7 @@ def evaluate(
     else:
         raise ValueError(f"unknown protocol {protocol!r}; choose from random, trajectory, both")
     scenes = select_scenes(dataset_root, splits, scene_ids)
+    check_evaluation(methods, dataset_root, scenes, Path(out_dir) / "results.jsonl")
     if success == "stop":
         _warn_policies_that_never_stop(methods)
     out_dir = Path(out_dir)
@@ -140,9 +151,9 @@ def evaluate(
     run_evaluation(dataset_root, methods, results, scenes, protocols, cfg, workers=workers, chunk_size=chunk_size,
                    max_episodes=max_episodes, show_progress=show_progress, sim=sim)
     # report only what this call asked for: the file may hold other methods / settings too
-    names = set(methods)
+    runs = method_seeds(methods)
     records = [r for r in read_results(results)
-               if r["method"] in names and r["scene_id"] in scenes and r["protocol"] in protocols
+               if (r["method"], int(r["seed"])) in runs and r["scene_id"] in scenes and r["protocol"] in protocols
                and r["success_mode"] == success and int(r["max_steps"]) == int(max_steps)]
     index = write_report(records, out_dir, dataset_root=dataset_root, maps=maps)
     # what this report was made from, beside it

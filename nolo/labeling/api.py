@@ -90,8 +90,11 @@ def _iter_gray_video(path: Path, threads: int = 0) -> Iterable[np.ndarray]:
         raise UnreadableVideoError(str(exc)) from None
 
 
-def load_frames(source, widths: Sequence[int], decode_threads: int = 0) -> tuple[list[list[np.ndarray]], tuple[int, int], str]:
+def load_frames(source, widths: Sequence[int], decode_threads: int = 0, max_width: int | None = None
+                ) -> tuple[list[list[np.ndarray]], tuple[int, int], str]:
     """Grey frames of a video file or an array/list of frames, resized to each width in `widths`.
+    ``max_width`` (a width the caller asked for) must not exceed the video's own width (checked
+    on the first frame, before any memory is spent on upscaled copies).
 
     Returns (one frame list per width, original (H, W), a name for messages).
     """
@@ -108,9 +111,8 @@ def load_frames(source, widths: Sequence[int], decode_threads: int = 0) -> tuple
             size = g.shape
             if min(size) == 0:
                 raise LabelingError(f"{label}: frames have no pixels ({size[1]}x{size[0]})")
-            too_wide = [w for w in widths if w > max(size[1], STATIC_WIDTH)]
-            if too_wide:
-                raise LabelingError(f"{label}: working width {too_wide[0]} px is wider than the video ({size[1]} px); "
+            if max_width is not None and max_width > max(size[1], STATIC_WIDTH):
+                raise LabelingError(f"{label}: working width {max_width} px is wider than the video ({size[1]} px); "
                                     f"use {MIN_WIDTH}..{max(size[1], STATIC_WIDTH)}")
         elif g.shape != size:
             raise MixedFrameSizeError(f"{label}: frame {i} is {g.shape[1]}x{g.shape[0]}, the first was {size[1]}x{size[0]}")
@@ -156,13 +158,14 @@ def label_video(
     `CalibrationWarning` and sets ``info["calibrated"] = False``.
     """
     check_width(width)
+    asked_width = width
     scorer = make_scorer(backend, **dict(backend_options or {}))
     is_match = isinstance(scorer, MatchScorer)
     if width is None:
         width = MATCH_WIDTH if is_match else int(getattr(scorer.backend, "preferred_width", DEFAULT_WIDTH))
     t0 = time.perf_counter()
     widths = [width] if width == STATIC_WIDTH else [width, STATIC_WIDTH]
-    outs, (h, w), label = load_frames(source, widths, decode_threads)
+    outs, (h, w), label = load_frames(source, widths, decode_threads, max_width=asked_width)
     frames, small = outs[0], outs[-1]
     actions, confidence, details = label_pairs(frames, scorer, static_frames=small)
     calibrated = details.calibration.get("turn_shift") is not None

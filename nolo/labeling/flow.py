@@ -123,7 +123,11 @@ def load_state_dict(path: str | os.PathLike) -> dict[str, Any]:
 
         # weights_only refuses pickled code objects: a downloaded checkpoint cannot run anything.
         state = torch.load(str(path), map_location="cpu", weights_only=True)
-    except pickle.UnpicklingError:
+    except pickle.UnpicklingError as exc:
+        if "Unsupported global" not in str(exc):  # not a pickle of objects: garbage or another format
+            reason = next((line.strip() for line in str(exc).splitlines() if line.strip() and "Weights only" not in line
+                           and "weights_only" not in line), type(exc).__name__)
+            raise ValueError(f"cannot read weights file {path} (.safetensors or a tensor-only .pt/.pth): {reason}") from None
         raise UnsafeWeightsError(f"weights file {path} holds more than tensors (pickled objects): refused, "
                                  "nothing in it was run") from None
     except Exception as exc:  # noqa: BLE001 - any failure means "not a readable tensor-only weights file"
