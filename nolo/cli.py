@@ -14,8 +14,36 @@ DEMO_SCENES = ("apartments-t01-l1", "apartments-t02-l2", "apartments-t13-l1", "b
 
 
 def _fail(message: str) -> None:
+    """A bad input or fault: one line, exit code 2 (the rule: nolo/validation.py)."""
     typer.secho(f"error: {message}", fg="red", err=True)
     raise typer.Exit(2)
+
+
+MAX_SEED = 2**32 - 1
+MAX_WORKERS = 256
+
+
+def _checked(*checks) -> None:
+    """Run the argument checks of a command before it starts; the first failure is its one line."""
+    from nolo.validation import InputError
+
+    try:
+        for check in checks:
+            check()
+    except InputError as exc:
+        _fail(str(exc))
+
+
+def _int(option: str, value, lo=None, hi=None):
+    from nolo.validation import check_int
+
+    return lambda: check_int(option, value, lo, hi)
+
+
+def _out_dir(path, option: str = "--out"):
+    from nolo.validation import check_output_dir
+
+    return lambda: check_output_dir(path, option)
 
 
 def _cpu_count() -> int:
@@ -33,7 +61,7 @@ def _scene_ids(family: str, split: str, scenes: list[str] | None, limit: int | N
         ids = list(scenes)
     else:
         ids = [scene_id(family, topo, lay) for topo, lay in split_scenes(family, split)]
-    return ids[:limit] if limit else ids
+    return ids[:limit] if limit is not None else ids
 
 
 @app.command()
@@ -51,6 +79,9 @@ def collect(
     seed: int = typer.Option(0, help="Base seed."),
 ) -> None:
     """Collect context videos, goal images and evaluation episodes (resumable)."""
+    _checked(_int("--limit", limit, 1), _int("--resolution", resolution, 64, 224), _int("--frames", frames, 10, 100_000),
+             _int("--rollouts", rollouts, 1, 100), _int("--episodes", episodes, 1, 1000),
+             _int("--workers", workers, 0, MAX_WORKERS), _int("--seed", seed, 0, MAX_SEED), _out_dir(out))
     from nolo.data.collect import CollectConfig
     from nolo.data.collect import collect as run_collect
     from nolo.data.dataset import DatasetError
@@ -74,34 +105,50 @@ def collect(
 @app.command()
 def label(
     path: Path = typer.Argument(..., help="A dataset folder, one scene folder, or any video file."),
-    backend: str = typer.Option("dis", help="dis, farneback, raft_small, raft_large, orb or sift."),
+    backend: str = typer.Option("dis", help="dis, farneback, raft_small, raft_large, orb, sift or matching (= orb)."),
     overwrite: bool = typer.Option(False, help="Relabel scenes that already have valid labels."),
     name: str | None = typer.Option(None, help="Label set name (default: the backend's); scenes get labels/<name>.json."),
     weights: Path | None = typer.Option(None, help="Local weights file for a learned flow backend (raft_small, raft_large)."),
-    width: int | None = typer.Option(None, help="Working width in pixels for the decision rule (default: the backend's)."),
+    width: int | None = typer.Option(None, help="Working width in pixels for the decision rule, 16-1024 and at most the video's (default: the backend's)."),
     family: str | None = typer.Option(None, help="In a dataset folder: only the scenes of this family (apartments, buildings)."),
     split: str | None = typer.Option(None, help="In a dataset folder: only the scenes of this split (train, unseen_room, ...)."),
+    accept_uncalibrated: bool = typer.Option(False, help="Write the labels of a video whose self-calibration found no turn (all MoveForward)."),
 ) -> None:
-    """Label pseudo actions between adjacent frames from the pixels alone (resumable)."""
+    """Label pseudo actions between adjacent frames from the pixels alone (resumable).
+
+    A video file's labels go beside it: VIDEO.labels.json (dis), VIDEO.NAME.labels.json (any other
+    label set). In a dataset folder a scene that cannot be labelled is reported and the others go
+    on; the command then exits with code 1.
+    """
+    from nolo.validation import check_input_file, check_name
+
+    _checked(_int("--width", width, 16, 1024), lambda: check_name("--name", name),
+             lambda: weights is None or check_input_file(weights, "weights file"))
     from nolo.data.dataset import DatasetError
     from nolo.labeling.api import LabelingError, label_path
 
     options = {}
-    if name:
+    if name is not None:
         options["name"] = name
-    if width:
+    if width is not None:
         options["width"] = width
     if weights:
-        if not weights.is_file():
-            _fail(f"weights file not found: {weights}")
         options["backend_options"] = {"weights": str(weights)}
     try:
-        summary = label_path(path, backend, overwrite=overwrite, family=family, split=split, **options)
+        summary = label_path(path, backend, overwrite=overwrite, family=family, split=split,
+                             require_calibration=not accept_uncalibrated, **options)
     except (LabelingError, DatasetError, ValueError) as exc:
         _fail(str(exc))
     kind = summary.pop("kind")
+    failed = summary.pop("failed", {})
+    if kind == "video" and summary.pop("skipped", False):
+        typer.echo(f"kept the labels of {path} in {summary['labels_path']} (--overwrite labels it again)")
+        return
     details = ", ".join(f"{k}={v}" for k, v in summary.items() if k not in ("scenes",))
     typer.echo(f"labelled {kind} {path}: {details}")
+    if failed:
+        typer.secho(f"error: {len(failed)} of {summary['scenes']} scenes not labelled: {', '.join(failed)}", fg="red", err=True)
+        raise typer.Exit(1)
 
 
 @app.command(context_settings={"allow_extra_args": True, "ignore_unknown_options": False})
@@ -114,8 +161,10 @@ def train(
     """Train VN-Bert offline. Extra arguments override config fields: model.hidden=128 train.steps=500."""
     from nolo.data.dataset import DatasetError
     from nolo.training import train as run_train
+    from nolo.validation import check_training
 
     try:
+        check_training(preset, data, run, list(ctx.args) or None)
         result = run_train(preset, data, run, overrides=list(ctx.args) or None)
     except (ValueError, DatasetError) as exc:
         _fail(str(exc))
@@ -132,18 +181,22 @@ def info(dataset: Path = typer.Argument(..., help="Dataset folder.")) -> None:
     try:
         ds = Dataset(dataset)
         counts: Counter = Counter()
+        frames: Counter = Counter()
         goals: Counter = Counter()
         eps: Counter = Counter()
         for sc in ds.scenes():
             key = (sc.family, sc.split)
             counts[key] += 1
+            frames[key] += sc.num_frames
             goals[key] += len(sc.goals)
             eps[key] += sum(len(sc.episodes(p)) for p in ("random", "trajectory"))
-    except DatasetError as exc:
+        if not counts:
+            raise DatasetError(f"no scene folders (with a meta.json) in {dataset}")
+    except (DatasetError, ValueError, KeyError) as exc:
         _fail(str(exc))
-    typer.echo("family      split          scenes  goal images  episodes")
+    typer.echo("family      split          scenes    frames  goal images  episodes")
     for (fam, sp), n in sorted(counts.items()):
-        typer.echo(f"{fam:<11} {sp:<14} {n:>6}  {goals[(fam, sp)]:>11}  {eps[(fam, sp)]:>8}")
+        typer.echo(f"{fam:<11} {sp:<14} {n:>6}  {frames[(fam, sp)]:>8}  {goals[(fam, sp)]:>11}  {eps[(fam, sp)]:>8}")
 
 
 @app.command("map")
@@ -156,9 +209,14 @@ def map_(
     from nolo.data.pictures import write_scene_pictures
 
     try:
-        for p in write_scene_pictures(SceneRecord(scene), out or scene):
-            typer.echo(str(p))
+        record = SceneRecord(scene)
     except DatasetError as exc:
+        _fail(str(exc))
+    _checked(_out_dir(out or scene))
+    try:
+        for p in write_scene_pictures(record, out or scene):
+            typer.echo(str(p))
+    except (DatasetError, ValueError) as exc:
         _fail(str(exc))
 
 
@@ -169,6 +227,7 @@ def demo(
     workers: int = typer.Option(0, help="Parallel worker processes (0: one per CPU core)."),
 ) -> None:
     """The main job, end to end on a small subset: collect, label, train NOLO and NOLO-C, evaluate, report."""
+    _checked(_int("--train-steps", train_steps, 1, 10_000_000), _int("--workers", workers, 0, MAX_WORKERS), _out_dir(out))
     from nolo.demo import DemoConfig, run_demo
 
     result = run_demo(out, DemoConfig(train_steps=train_steps, workers=workers or _cpu_count()), log=typer.echo)
@@ -188,7 +247,12 @@ def eval_(
     max_episodes: int | None = typer.Option(None, help="Only the first N episodes per scene and protocol."),
     workers: int = typer.Option(0, help="Parallel worker processes (0: one per CPU core)."),
 ) -> None:
-    """Evaluate methods on a dataset's episodes: SR, SPL, TL, NE tables, charts, maps, index.html."""
+    """Evaluate methods on a dataset's episodes: SR, SPL, TL, NE tables, charts, maps, index.html.
+
+    A name given twice must name seeds of one method (the same kind and settings, another
+    run_dir or seed); a results folder that holds another spec under a name is refused."""
+    _checked(_int("--max-steps", max_steps, 1, 100_000), _int("--max-episodes", max_episodes, 1),
+             _int("--workers", workers, 0, MAX_WORKERS), _out_dir(out))
     from nolo.data.dataset import DatasetError
     from nolo.evaluation import evaluate, parse_methods
 
@@ -229,6 +293,9 @@ def benchmark(
     train_jobs: int = typer.Option(0, help="Training runs side by side, one process each (0: one per CPU core; one on a GPU)."),
 ) -> None:
     """The full protocol: train every method with several seeds, evaluate them all, gather the tables."""
+    _checked(_int("--seeds", seeds, 1, 1000), _int("--ablation-seeds", ablation_seeds, 1, 1000),
+             _int("--max-episodes", max_episodes, 1), _int("--workers", workers, 0, MAX_WORKERS),
+             _int("--train-jobs", train_jobs, 0, MAX_WORKERS), _out_dir(out))
     from nolo.benchmark import BASELINES, LEARNED, BenchmarkConfig, run_benchmark
     from nolo.data.dataset import DatasetError
 
@@ -279,6 +346,22 @@ def serve(
                    workers=workers, max_sessions=max_sessions, session_ttl=session_ttl, ready=ready, **kwargs)
     except (ValueError, OSError) as exc:
         _fail(str(exc))
+
+
+@app.command("export")
+def export(
+    run: Path = typer.Argument(..., help="A training run folder."),
+    out: Path = typer.Argument(..., help="The bundle to write: NAME.nolo (zip) or NAME.safetensors (one tensor file)."),
+    label_backend: str | None = typer.Option(None, help="Pseudo-labeler for new context videos (default: the run's label set if it is a backend, else dis)."),
+) -> None:
+    """Bundle a trained run into one file (weights, config, encoders, labeler); never a pickle."""
+    from nolo.training.bundle import describe, export_bundle
+
+    try:
+        export_bundle(run, out, label_backend=label_backend)
+    except (ValueError, OSError) as exc:
+        _fail(str(exc))
+    typer.echo(f"wrote {out}: {describe(out)}")
 
 
 def main() -> None:

@@ -60,26 +60,17 @@ def default_stop_threshold(cfg) -> float:
 
 
 def load_image(image) -> np.ndarray:
-    """An RGB uint8 (H, W, 3) array from a path or an array (grey and RGBA accepted)."""
-    if isinstance(image, (str, os.PathLike)):
-        import imageio.v3 as iio
+    """An RGB uint8 (H, W, 3) array from a path or an array (grey and RGBA accepted); a file that
+    is not an image, or an image without pixels, is one ValueError (nolo.validation.read_image)."""
+    from nolo.validation import read_image
 
-        path = Path(image)
-        if not path.is_file():
-            raise ValueError(f"goal image not found: {path}")
-        image = iio.imread(path)
-    arr = np.asarray(image)
-    if arr.ndim == 2:
-        arr = np.repeat(arr[..., None], 3, axis=-1)
-    if arr.ndim != 3 or arr.shape[-1] not in (3, 4):
-        raise ValueError(f"an image must be (H, W, 3) RGB, got shape {arr.shape}")
-    if arr.dtype != np.uint8:
-        raise ValueError(f"an image must be uint8, got {arr.dtype}")
-    return np.ascontiguousarray(arr[..., :3])
+    return read_image(image, "goal image" if isinstance(image, (str, os.PathLike)) else "an image")
 
 
 def load_video(video) -> np.ndarray:
-    """(N, H, W, 3) uint8 frames from a video path or an array."""
+    """(N, H, W, 3) uint8 frames from a video path, an array or a list of frames of one size."""
+    from nolo.validation import check_frames
+
     if isinstance(video, (str, os.PathLike)):
         from nolo.data.video import read_video
 
@@ -87,9 +78,7 @@ def load_video(video) -> np.ndarray:
         if not path.is_file():
             raise ValueError(f"context video not found: {path}")
         video = read_video(path)
-    arr = np.asarray(video)
-    if arr.ndim != 4 or arr.shape[-1] != 3 or arr.dtype != np.uint8:
-        raise ValueError(f"context frames must be (N, H, W, 3) uint8, got shape {arr.shape} {arr.dtype}")
+    arr = check_frames(video)
     if len(arr) < 2:
         raise ValueError(f"a context video needs at least 2 frames, got {len(arr)}")
     return arr
