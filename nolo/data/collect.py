@@ -28,7 +28,6 @@ import math
 import os
 import shutil
 import time
-from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
@@ -39,6 +38,7 @@ from nolo.data.dataset import FORMAT_VERSION, Dataset, DatasetError, partial_dir
 from nolo.fileio import read_json, write_json, write_npz
 from nolo.simulator.backends import DEFAULT_BACKEND, Backend, get_backend
 from nolo.simulator.protocol import Pose, Scene, Simulator, SimulatorConfig
+from nolo.workers import run_in_workers
 
 
 @dataclass
@@ -353,22 +353,7 @@ def collect_scene(sim: Simulator, spec: Scene, out_root: str | os.PathLike, cfg:
 _worker: dict = {}
 
 
-def _die_with_parent() -> None:
-    """Linux: a worker is sent SIGTERM when the collecting process dies, instead of running on."""
-    import ctypes
-    import signal
-    import sys
-
-    if sys.platform.startswith("linux"):
-        try:
-            ctypes.CDLL("libc.so.6", use_errno=True).prctl(1, int(signal.SIGTERM))  # PR_SET_PDEATHSIG
-        except OSError:
-            pass
-
-
-def _worker_init(sim_config: dict, backend: Backend, in_subprocess: bool = False) -> None:
-    if in_subprocess:
-        _die_with_parent()
+def _worker_init(sim_config: dict, backend: Backend) -> None:
     backend = get_backend(backend)
     _worker.clear()
     _worker["backend"], _worker["sim"] = backend, backend.create(SimulatorConfig(**sim_config))
@@ -429,16 +414,13 @@ def collect(
                 stats.append(_worker_collect(sid, str(out_root), asdict(cfg)))
                 bar.update(1)
         else:
-            import multiprocessing as mp
 
-            with ProcessPoolExecutor(
-                max_workers=workers, mp_context=mp.get_context("spawn"), initializer=_worker_init,
-                initargs=(asdict(sim_config), backend, True)
-            ) as pool:
-                futures = [pool.submit(_worker_collect, sid, str(out_root), asdict(cfg)) for sid in todo]
-                for fut in as_completed(futures):
-                    stats.append(fut.result())
-                    bar.update(1)
+            def done(st: SceneStats) -> None:
+                stats.append(st)
+                bar.update(1)
+
+            run_in_workers(_worker_collect, [(sid, str(out_root), asdict(cfg)) for sid in todo], workers,
+                           initializer=_worker_init, initargs=(asdict(sim_config), backend), on_result=done)
     finally:
         bar.close()
     return stats
