@@ -26,7 +26,8 @@ def _atomic_write_bytes(path: Path, data: bytes) -> None:
         raise
 
 
-def _to_jsonable(obj: Any) -> Any:
+def to_jsonable(obj: Any) -> Any:
+    """The `default=` of json.dumps for what numpy and pathlib hand over: arrays, scalars, paths."""
     if isinstance(obj, np.ndarray):
         return obj.tolist()
     if isinstance(obj, np.generic):
@@ -43,7 +44,7 @@ def write_text(path: str | os.PathLike, text: str) -> None:
 
 def write_json(path: str | os.PathLike, obj: Any) -> None:
     """Write `obj` as indented JSON, atomically (temporary file + rename)."""
-    text = json.dumps(obj, indent=1, default=_to_jsonable)
+    text = json.dumps(obj, indent=1, default=to_jsonable)
     _atomic_write_bytes(Path(path), (text + "\n").encode())
 
 

@@ -1,0 +1,40 @@
+"""Method specs: {name: spec or [spec per training seed]}, checked and normalised before a
+run (specs travel to worker processes and into every result line, so they must be JSON)."""
+
+from __future__ import annotations
+
+import json
+import os
+from pathlib import Path
+from typing import Any
+
+
+def normalise_methods(methods: dict[str, Any]) -> dict[str, list[dict]]:
+    """{name: spec or [spec per training seed]} -> {name: [spec, ...]}, validated."""
+    if not isinstance(methods, dict) or not methods:
+        raise ValueError("methods must be a non-empty dict {name: spec or list of specs}")
+    out = {}
+    for name, specs in methods.items():
+        if not isinstance(name, str) or not name or any(c in name for c in "/\\\n"):
+            raise ValueError(f"bad method name {name!r}")
+        specs = [specs] if isinstance(specs, dict) else list(specs)
+        if not specs:
+            raise ValueError(f"method {name!r} has no spec")
+        for s in specs:
+            make_policy_check(name, {k: (os.fspath(v) if isinstance(v, os.PathLike) else v) for k, v in s.items()} if isinstance(s, dict) else s)
+        # paths become strings: specs are stored in every result line and sent to workers
+        out[name] = [{k: (os.fspath(v) if isinstance(v, os.PathLike) else v) for k, v in s.items()} for s in specs]
+    return out
+
+
+def make_policy_check(name: str, spec: dict) -> None:
+    from nolo.evaluation.policies import POLICY_KINDS
+
+    if not isinstance(spec, dict) or spec.get("kind") not in POLICY_KINDS:
+        raise ValueError(f"method {name!r}: spec needs 'kind' in {', '.join(POLICY_KINDS)}, got {spec!r}")
+    if spec["kind"] == "nolo" and not (Path(str(spec.get("run_dir", ""))) / "config.json").is_file():
+        raise ValueError(f"method {name!r}: run_dir {spec.get('run_dir')!r} is not a training run folder")
+    try:
+        json.dumps(spec)
+    except TypeError:
+        raise ValueError(f"method {name!r}: spec must be JSON-serialisable (worker processes rebuild it)") from None
