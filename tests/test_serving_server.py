@@ -3,25 +3,18 @@ in-process NoloPolicy, bad and oversized messages, tokens, retries, /healthz."""
 
 from __future__ import annotations
 
-import sys
 import threading
-from pathlib import Path
 
 import numpy as np
 import pytest
 import torch
-
-try:
-    from tests.helpers.tiny_runs import make_tiny_run
-except ImportError:  # the older test layout
-    sys.path.insert(0, str(Path(__file__).parent))
-    from conftest_training import make_tiny_run  # noqa: E402
 
 from nolo.client import PolicyClient, RemotePolicyError, ServerUnavailable, healthz
 from nolo.data.dataset import Dataset
 from nolo.serving.policy import NoloPolicy
 from nolo.serving.server import PolicyServer, ServerThread, check_listen, policy_factory
 from nolo.serving.wire import encode_array, encode_image, packb, unpackb
+from tests.helpers.tiny_runs import make_tiny_run
 
 torch.set_num_threads(1)
 LIMIT = 1 << 20

@@ -41,8 +41,13 @@ def load_file(path: str) -> dict[str, torch.Tensor]:
 
 
 def checkpoint_dir(run_dir: str | os.PathLike) -> Path | None:
-    """The complete checkpoint folder of a run, or None."""
+    """The complete checkpoint folder of a run, or None; for a bundle file (nolo/training/bundle.py)
+    the folder its weights are extracted to."""
     run_dir = Path(run_dir)
+    if run_dir.is_file():
+        from nolo.training.bundle import extract
+
+        return extract(run_dir)[1]
     for name in (CKPT, OLD):
         d = run_dir / name
         if (d / "state.json").is_file():
@@ -66,6 +71,11 @@ def write_config(run_dir: str | os.PathLike, cfg: Config) -> None:
 
 
 def read_config(run_dir: str | os.PathLike) -> Config:
+    """The Config of a run folder or of a bundle file."""
+    if Path(run_dir).is_file():
+        from nolo.training.bundle import bundle_config
+
+        return bundle_config(run_dir)
     path = Path(run_dir) / "config.json"
     if not path.is_file():
         raise ValueError(f"not a training run folder (no config.json): {run_dir}")
