@@ -169,7 +169,9 @@ def run_benchmark(dataset_root: str | Path, out: str | Path, cfg: BenchmarkConfi
             continue
         for source in sorted(label_sources):
             stage(f"labels {source!r} for {family}")
-            label_dataset(dataset_root, source, family=family)
+            failed = label_dataset(dataset_root, source, family=family)["failed"]
+            if failed:  # each was reported as it failed; training and evaluation need every scene's labels
+                raise ValueError(f"{len(failed)} scenes could not be labelled {source!r}: {', '.join(failed)}")
 
     def present(splits: list[str]) -> list[str]:
         """The family/split names that have scenes here; a subset of the dataset skips the rest."""

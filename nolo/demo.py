@@ -67,7 +67,9 @@ def run_demo(out: str | Path, cfg: DemoConfig | None = None, log=print) -> dict:
         write_scene_pictures(sc, out / "pictures")
 
     stage("2/5 labelling pseudo actions from the pixels (DIS optical flow)")
-    label_dataset(data, "dis")
+    failed = label_dataset(data, "dis")["failed"]
+    if failed:  # each was reported as it failed; the later stages need every scene's labels
+        raise ValueError(f"{len(failed)} scenes could not be labelled: {', '.join(failed)}")
     scenes = Dataset(data).scenes()
     agree = [float((sc.labels("dis").actions == sc.actions).mean()) for sc in scenes]
     log(f"        label accuracy against the simulator's true actions: {100 * sum(agree) / len(agree):.1f} % (the labeler never reads them)")
