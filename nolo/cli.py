@@ -228,9 +228,13 @@ def demo(
 ) -> None:
     """The main job, end to end on a small subset: collect, label, train NOLO and NOLO-C, evaluate, report."""
     _checked(_int("--train-steps", train_steps, 1, 10_000_000), _int("--workers", workers, 0, MAX_WORKERS), _out_dir(out))
+    from nolo.data.dataset import DatasetError
     from nolo.demo import DemoConfig, run_demo
 
-    result = run_demo(out, DemoConfig(train_steps=train_steps, workers=workers or _cpu_count()), log=typer.echo)
+    try:
+        result = run_demo(out, DemoConfig(train_steps=train_steps, workers=workers or _cpu_count()), log=typer.echo)
+    except (ValueError, DatasetError) as exc:
+        _fail(str(exc))
     typer.echo(f"done in {result['seconds'] / 60:.1f} min; open {result['index']}")
 
 
