@@ -24,6 +24,9 @@ import time
 from dataclasses import dataclass
 from pathlib import Path
 
+from nolo.evaluation.episode import MAX_STEPS
+from nolo.simulator.scenes import TEST_SPLITS
+
 # The learned methods: training overrides on top of the preset. NOLO(M) learns from keypoint-
 # matching pseudo labels, the oracle from the simulator's true actions (an upper bound).
 LEARNED = {
@@ -38,7 +41,6 @@ BASELINES = {
     "Random": {"kind": "random"},
     "Topological": {"kind": "topological"},
 }
-TEST_SPLITS = {"apartments": ("unseen_layout", "unseen_room"), "buildings": ("test",)}
 # cross-domain: (trained on, tested on split)
 CROSS_DOMAIN = {"apartments": "buildings/test", "buildings": "apartments/unseen_room"}
 
@@ -72,7 +74,7 @@ class BenchmarkConfig:
     """Start protocol(s): random, trajectory or both."""
     success: str = "visible"
     """visible (the paper) or stop (Habitat)."""
-    max_steps: int = 500
+    max_steps: int = MAX_STEPS
     """Step budget per episode, the same for every method."""
     max_episodes: int | None = None
     """At most this many episodes per scene and protocol (None: all)."""

@@ -11,8 +11,10 @@ from nolo.data.dataset import Dataset
 from nolo.evaluation.report import write_report
 from nolo.evaluation.runner import MAX_STEPS, PROTOCOLS, RunConfig, normalise_methods, read_results, run_evaluation
 from nolo.fileio import write_json
+from nolo.simulator.scenes import TEST_SPLITS as SCENE_TEST_SPLITS
 
-TEST_SPLITS = ("unseen_layout", "unseen_room", "test")
+# every family's held-out splits, in order (apartments: unseen_layout, unseen_room; buildings: test)
+TEST_SPLITS = tuple(dict.fromkeys(split for splits in SCENE_TEST_SPLITS.values() for split in splits))
 
 
 def select_scenes(dataset_root, splits=None, scene_ids=None) -> list[str]:

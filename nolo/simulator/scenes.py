@@ -154,6 +154,11 @@ class FamilySpec:
         held_out_layout = (self.held_out_layout_split,) if self.held_out_layout_split else ()
         return ("train", *held_out_layout, self.held_out_topology_split)
 
+    @property
+    def test_splits(self) -> tuple[str, ...]:
+        """The held-out splits, where evaluation and the benchmark test by default."""
+        return tuple(sp for sp in self.splits if sp != "train")
+
     def split_of(self, topology: int, layout: int) -> str:
         if topology > self.train_topologies:
             return self.held_out_topology_split
@@ -499,6 +504,7 @@ FAMILY_SPECS: dict[str, FamilySpec] = {
 
 FAMILIES = tuple(FAMILY_SPECS)
 SPLITS = {name: f.splits for name, f in FAMILY_SPECS.items()}
+TEST_SPLITS = {name: f.test_splits for name, f in FAMILY_SPECS.items()}
 PALETTES = {name: f.palette for name, f in FAMILY_SPECS.items()}
 
 
