@@ -10,8 +10,6 @@ import typer
 
 app = typer.Typer(add_completion=False, no_args_is_help=True, help="Video navigation from one walk-through video (NOLO).")
 
-DEMO_SCENES = ("apartments-t01-l1", "apartments-t02-l2", "apartments-t13-l1", "buildings-071")
-
 
 def _fail(message: str) -> None:
     """A bad input or fault: one line, exit code 2 (the rule: nolo/validation.py)."""
