@@ -229,7 +229,7 @@ def test_goal_localisation_script_scores_matches_against_the_ground_truth(tiny_d
     import subprocess
     import sys
 
-    script = Path(__file__).parent.parent / "benchmarks" / "goal_localisation.py"
+    script = Path(__file__).parent.parent / "benchmarks" / "probes" / "goal_localisation.py"
     run = lambda *a: subprocess.run([sys.executable, str(script), str(tiny_ds), "--split", "train", *a],  # noqa: E731
                                     capture_output=True, text=True, timeout=300)
     out = run("--descriptor", "thumbnail", "random")

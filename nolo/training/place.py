@@ -1,0 +1,258 @@
+"""Train the place model (nolo.model.place_model) on context videos and their pseudo labels.
+
+    from nolo.training.place import PlaceTrainConfig, train_place_model
+    train_place_model(["data/apartments", "data/buildings"], "runs/place.safetensors", PlaceTrainConfig(seed=0))
+
+or `nolo train-place -d data/apartments -d data/buildings -o runs/place.safetensors`.
+
+A sample is a pair of frames (a, b) of one training video, with targets from the video's
+pseudo-odometry (nolo.navigation.odometry.dead_reckon of its labels): the steps from a's pose
+to b's (cut at max_steps: "far"), the first action of that way, whether they are the same
+place, and b's pose seen from a. Pairs are drawn three ways, so that near, revisited and far
+pairs are all common:
+
+    near       b within `window` frames of a along the walk
+    revisit    b anywhere in the video whose odometry puts it within `revisit_radius` steps
+               of a: the loop closures a graph of the walk needs, found from the moves alone
+    any        b anywhere in the video (mostly far)
+
+plus `foreign` pairs with b from another scene (always far, never the same place). Losses,
+summed with weight 1 (logged under these names):
+
+    loss/steps   cross-entropy of the step-distance classes
+    loss/same    binary cross-entropy of same_place
+    loss/action  cross-entropy of the first action, on pairs 1 .. max_steps - 1 steps apart
+    loss/pose    smooth L1 of (forward, left, cos, sin), on pairs at most `pose_steps` apart
+
+Features come from the dataset's feature cache (the one `nolo train` uses), so a dataset's
+videos are encoded once for every run. Training on the cached features takes minutes on 2 cores.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+from torch import Tensor
+
+from nolo.model.place_model import PlaceModel, PlaceModelConfig, save_place_model
+from nolo.navigation.odometry import ARRIVED, dead_reckon, plan_steps, same_place
+
+
+@dataclass
+class PlaceTrainConfig:
+    """How the place model is trained."""
+
+    model: PlaceModelConfig = field(default_factory=PlaceModelConfig)
+    """Sizes and the frozen encoder."""
+    labels: str = "dis"
+    """Which label set of each scene gives the odometry (a labels/<name>.json)."""
+    split: str = "train"
+    """Scenes of this split of every dataset are used."""
+    steps: int = 4000
+    """Optimiser updates."""
+    batch_size: int = 512
+    """Pairs per update."""
+    lr: float = 1e-3
+    """AdamW learning rate (cosine decay to 10 % over the run)."""
+    weight_decay: float = 0.01
+    """AdamW weight decay."""
+    window: int = 12
+    """'near' pairs are at most this many frames apart along the walk."""
+    revisit_radius: float = 3.0
+    """'revisit' pairs are at most this many steps apart by odometry."""
+    mix: tuple[float, float, float, float] = (0.4, 0.25, 0.25, 0.1)
+    """Shares of near, revisit, any and foreign pairs."""
+    pose_steps: int = 8
+    """The pose loss is on pairs at most this many steps apart."""
+    seed: int = 0
+    """Seeds the model's initialisation and the pair draws."""
+    threads: int | None = None
+    """Torch threads (None: torch's default)."""
+
+    def __post_init__(self) -> None:
+        if isinstance(self.model, dict):
+            self.model = PlaceModelConfig(**self.model)
+        if self.steps < 1 or self.batch_size < 8:
+            raise ValueError(f"steps must be >= 1 and batch_size >= 8, got {self.steps} and {self.batch_size}")
+        if self.window < 1:
+            raise ValueError(f"window must be >= 1, got {self.window}")
+        if len(self.mix) != 4 or min(self.mix) < 0 or not math.isclose(sum(self.mix), 1.0, abs_tol=1e-6):
+            raise ValueError(f"mix must be 4 non-negative shares summing to 1, got {self.mix}")
+        self.mix = tuple(float(m) for m in self.mix)
+
+
+@dataclass
+class VideoOdometry:
+    """One training video: frozen features, their mean, pseudo-odometry poses, revisit lists."""
+
+    scene_id: str
+    features: Tensor  # (N, D)
+    mean: Tensor  # (D,)
+    poses: np.ndarray  # (N, 3)
+    revisits: list[np.ndarray]  # per frame: frames within revisit_radius steps
+
+
+def scene_features(scene, cfg: PlaceModelConfig, cache_root: str | os.PathLike, encoder=None, log=print) -> Tensor:
+    """(N, D) frozen features of every frame of a scene, through the dataset's feature cache."""
+    from nolo.model.encoders import FeatureCache
+
+    return FeatureCache(cache_root).get(scene, cfg.encoder, cfg.image_size, cfg.encoder_weights, encoder=encoder, log=log)
+
+
+def load_videos(datasets: list[str | os.PathLike], cfg: PlaceTrainConfig, log=print) -> list[VideoOdometry]:
+    from scipy.spatial import cKDTree
+
+    from nolo.data.dataset import Dataset
+    from nolo.model.encoders import build_goal_encoder
+
+    videos: list[VideoOdometry] = []
+    encoder = None
+    for root in datasets:
+        ds = Dataset(root)
+        scenes = ds.scenes(split=cfg.split)
+        missing = [s.scene_id for s in scenes if not s.has_labels(cfg.labels)]
+        if missing:
+            raise ValueError(f"{len(missing)} {cfg.split} scenes of {root} have no {cfg.labels!r} labels "
+                             f"(e.g. {missing[0]}); run `nolo label {root}` first")
+        cache = Path(root) / ".nolo_cache" / "features"
+        for scene in scenes:
+            from nolo.model.encoders import FeatureCache
+
+            if FeatureCache(cache).cached(scene, cfg.model.encoder, cfg.model.image_size, cfg.model.encoder_weights) is None and encoder is None:
+                encoder = build_goal_encoder(cfg.model.encoder, cfg.model.encoder_weights)
+            feats = scene_features(scene, cfg.model, cache, encoder=encoder, log=log)
+            labels = scene.labels(cfg.labels)
+            poses = dead_reckon(labels.actions, labels.static, cfg.model.turn_degrees)
+            tree = cKDTree(poses[:, :2])
+            revisits = [np.asarray(r, dtype=np.int64) for r in tree.query_ball_point(poses[:, :2], cfg.revisit_radius)]
+            videos.append(VideoOdometry(scene.scene_id, feats, feats.mean(0), poses, revisits))
+    if len(videos) < 2:
+        raise ValueError(f"need at least 2 {cfg.split} videos to train a place model, found {len(videos)} in {', '.join(map(str, datasets))}")
+    return videos
+
+
+class PairSampler:
+    """Draws batches of (a, b) frame pairs with their odometry targets; numpy Generator only."""
+
+    def __init__(self, videos: list[VideoOdometry], cfg: PlaceTrainConfig, seed: int):
+        self.videos, self.cfg = videos, cfg
+        self.rng = np.random.default_rng(seed)
+
+    def sample(self, batch_size: int) -> dict[str, Tensor]:
+        cfg, rng = self.cfg, self.rng
+        m = cfg.model
+        kinds = rng.choice(4, size=batch_size, p=cfg.mix)
+        vids = rng.integers(len(self.videos), size=batch_size)
+        fa, fb, mean, pa, pb, foreign = [], [], [], [], [], []
+        for kind, v in zip(kinds, vids):
+            video = self.videos[v]
+            n = len(video.poses)
+            i = int(rng.integers(n))
+            other = video
+            if kind == 0:
+                j = int(np.clip(i + rng.integers(-cfg.window, cfg.window + 1), 0, n - 1))
+            elif kind == 1:
+                j = int(rng.choice(video.revisits[i]))
+            elif kind == 2:
+                j = int(rng.integers(n))
+            else:
+                w = int(rng.integers(len(self.videos) - 1))
+                other = self.videos[w + (w >= v)]
+                j = int(rng.integers(len(other.poses)))
+            fa.append(video.features[i])
+            fb.append(other.features[j])
+            mean.append(video.mean)
+            pa.append(video.poses[i])
+            pb.append(other.poses[j])
+            foreign.append(kind == 3)
+        pa, pb, foreign = np.stack(pa), np.stack(pb), np.asarray(foreign)
+        steps, first = plan_steps(pa, pb, m.turn_degrees)
+        same = same_place(pa, pb, m.turn_degrees) & ~foreign
+        steps = np.where(foreign, m.max_steps, np.minimum(steps, m.max_steps))
+        from nolo.navigation.odometry import relative
+
+        fwd, left, dh = relative(pa, pb)
+        return {
+            "fa": torch.stack(fa), "fb": torch.stack(fb), "mean": torch.stack(mean),
+            "steps": torch.from_numpy(steps),
+            "same": torch.from_numpy(same.astype(np.float32)),
+            "action": torch.from_numpy(np.where((first == ARRIVED) | (steps >= m.max_steps), -100, first)),
+            "pose": torch.from_numpy(np.stack([fwd, left, np.cos(dh), np.sin(dh)], -1).astype(np.float32)),
+            "pose_mask": torch.from_numpy(~foreign & (steps <= cfg.pose_steps)),
+        }
+
+
+def place_losses(model: PlaceModel, batch: dict[str, Tensor]) -> dict[str, Tensor]:
+    out = model(batch["fa"], batch["fb"], batch["mean"])
+    losses = {
+        "loss/steps": F.cross_entropy(out.steps_logits, batch["steps"]),
+        "loss/same": F.binary_cross_entropy_with_logits(out.same_logit, batch["same"]),
+        "loss/action": F.cross_entropy(out.action_logits, batch["action"], ignore_index=-100)
+        if (batch["action"] >= 0).any() else out.action_logits.sum() * 0.0,
+    }
+    mask = batch["pose_mask"]
+    losses["loss/pose"] = (F.smooth_l1_loss(out.pose[mask], batch["pose"][mask]) if mask.any() else out.pose.sum() * 0.0)
+    with torch.no_grad():
+        losses["metric/steps_within1"] = ((out.steps_logits.argmax(-1) - batch["steps"]).abs() <= 1).float().mean()
+        valid = batch["action"] >= 0
+        losses["metric/action_acc"] = ((out.action_logits.argmax(-1) == batch["action"])[valid].float().mean()
+                                       if valid.any() else torch.tensor(float("nan")))
+    return losses
+
+
+def train_place_model(datasets: list[str | os.PathLike], out: str | os.PathLike, cfg: PlaceTrainConfig | None = None,
+                      log=print, progress: bool = True) -> dict:
+    """Train on the `cfg.split` scenes of every dataset; write the model to ``out`` (safetensors,
+    atomically) and return the last logged losses."""
+    cfg = cfg or PlaceTrainConfig()
+    out = Path(out)
+    if out.exists() and not out.is_file():
+        raise ValueError(f"--out must be a file path, {out} is a folder")
+    if out.suffix != ".safetensors":
+        raise ValueError(f"a place model is written as .safetensors, got {out.name}")
+    for root in datasets:
+        if not Path(root).is_dir():
+            raise ValueError(f"dataset folder not found: {root}")
+    if cfg.threads:
+        torch.set_num_threads(int(cfg.threads))
+    torch.manual_seed(cfg.seed)
+    t0 = time.time()
+    videos = load_videos(datasets, cfg, log=log)
+    log(f"place model: {len(videos)} videos, {sum(len(v.poses) for v in videos)} frames ({time.time() - t0:.0f} s to load)")
+    model = PlaceModel(cfg.model)
+    with torch.no_grad():
+        model.global_mean.copy_(torch.stack([v.mean for v in videos]).mean(0))
+    opt = torch.optim.AdamW(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
+    sched = torch.optim.lr_scheduler.LambdaLR(opt, lambda s: 0.1 + 0.9 * 0.5 * (1 + math.cos(math.pi * min(s, cfg.steps) / cfg.steps)))
+    sampler = PairSampler(videos, cfg, cfg.seed)
+    model.train()
+    from tqdm import tqdm
+
+    bar = tqdm(range(cfg.steps), desc="train-place", disable=not progress, mininterval=2.0)
+    running: dict[str, float] = {}
+    for step in bar:
+        losses = place_losses(model, sampler.sample(cfg.batch_size))
+        total = sum(v for k, v in losses.items() if k.startswith("loss/"))
+        opt.zero_grad(set_to_none=True)
+        total.backward()
+        opt.step()
+        sched.step()
+        for k, v in losses.items():
+            running[k] = 0.98 * running.get(k, float(v)) + 0.02 * float(v)
+        if step % 50 == 0:
+            bar.set_postfix(steps=f"{running['loss/steps']:.3f}", within1=f"{running['metric/steps_within1']:.3f}",
+                            act=f"{running['metric/action_acc']:.3f}")
+    model.eval()
+    summary = {k: round(v, 4) for k, v in running.items()}
+    extra = {"train": asdict(cfg), "datasets": [str(d) for d in datasets], "videos": len(videos),
+             "seconds": round(time.time() - t0, 1), "final": summary}
+    save_place_model(model, out, extra=extra)
+    log(f"place model written to {out} in {time.time() - t0:.0f} s: {summary}")
+    return summary

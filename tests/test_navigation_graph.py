@@ -1,0 +1,106 @@
+"""Pseudo-odometry, the context graph and planning, on hand-made trajectories."""
+
+import math
+
+import numpy as np
+import pytest
+
+from nolo.actions import Action
+from nolo.navigation.graph import ContextGraph, GraphConfig
+from nolo.navigation.odometry import ARRIVED, dead_reckon, plan_steps, relative, same_place
+
+F, L, R = int(Action.MOVE_FORWARD), int(Action.TURN_LEFT), int(Action.TURN_RIGHT)
+
+
+def square_loop(side: int = 4, laps: int = 2) -> list[int]:
+    """Walk a square of `side` steps `laps` times, turning left 90 degrees (3 x 30) at each corner."""
+    return ([F] * side + [L, L, L]) * 4 * laps
+
+
+def test_dead_reckon_square_returns_home():
+    poses = dead_reckon(np.array(square_loop(4, 1)))
+    assert np.allclose(poses[-1, :2], 0.0, atol=1e-9)
+    assert math.isclose(poses[-1, 2] % (2 * math.pi), 0.0, abs_tol=1e-9)
+    assert np.allclose(poses[4], [4, 0, 0])  # four steps along +x
+
+
+def test_static_pairs_do_not_move():
+    actions = np.array([F, F, F])
+    poses = dead_reckon(actions, np.array([False, True, False]))
+    assert np.allclose(poses[:, 0], [0, 1, 1, 2])
+
+
+def test_plan_steps_and_first_action():
+    a = np.array([0.0, 0.0, 0.0])
+    ahead = np.array([3.0, 0.0, 0.0])
+    left = np.array([0.0, 2.0, math.pi / 2])
+    steps, first = plan_steps(np.stack([a, a, a]), np.stack([ahead, left, a]))
+    assert steps.tolist() == [3, 3 + 2, 0]  # walk 3; turn 3 x 30 then walk 2; already there
+    assert first.tolist() == [F, L, ARRIVED]
+    _, first = plan_steps(a, np.array([0.0, 0.0, -math.pi / 3]))
+    assert int(first) == R  # same spot, heading to the right: turn right
+
+
+def test_relative_and_same_place():
+    a = np.array([1.0, 1.0, math.pi / 2])  # facing +y
+    b = np.array([1.0, 3.0, math.pi / 2])
+    fwd, left, dh = relative(a, b)
+    assert np.allclose([fwd, left, dh], [2.0, 0.0, 0.0])
+    assert same_place(a, b)
+    assert not same_place(a, np.array([1.0, 3.0, -math.pi / 2]))  # same spot, facing the other way
+    assert not same_place(a, np.array([5.0, 1.0, math.pi / 2]))
+
+
+def test_graph_finds_loop_closures_where_the_walk_revisits():
+    actions = np.array(square_loop(4, 2))
+    g = ContextGraph.from_labels(actions, None)
+    assert g.n == len(actions) + 1
+    assert len(g.loop_closures) > 0
+    lap = len(actions) // 2
+    # every closure joins a frame of the first lap with its twin of the second (or a corner's neighbours)
+    gaps = np.abs(g.loop_closures[:, 1] - g.loop_closures[:, 0])
+    assert (gaps >= lap - 6).all() or (np.isin(gaps % lap, [0, 1, 2, 3, lap - 1, lap - 2, lap - 3])).all()
+    assert any(abs(int(j) - int(i)) == lap for i, j in g.loop_closures)
+
+
+def test_a_straight_walk_has_no_loop_closures():
+    g = ContextGraph.from_labels(np.array([F] * 30), None)
+    assert len(g.loop_closures) == 0
+    assert g.num_edges == 30
+
+
+def test_blocked_repeats_are_not_nodes():
+    actions = np.array([F, F, F, F])
+    static = np.array([False, True, True, False])
+    g = ContextGraph.from_labels(actions, static)
+    assert g.frames.tolist() == [0, 1, 4]
+
+
+def test_planning_takes_the_shortcut_a_loop_closure_opens():
+    # out along +x, turn around, come back: the return path passes the outbound frames
+    out = [F] * 8
+    back = [L] * 6 + [F] * 8
+    g = ContextGraph.from_labels(np.array(out + back), None, cfg=GraphConfig(link_radius=0.6))
+    goal = len(out) + len(back)  # the last frame, back at the start
+    dist, pred = g.plan([goal])
+    # from the far end the way home is 8 steps, not the walk's 6 turns + 8 steps of frames in time order
+    assert dist[8] <= 8.0 + 1e-6
+    assert dist[0] <= 0.25 + 1e-6  # frame 0 stands where the goal frame does
+    # following the predecessors from frame 4 reaches the goal
+    node, hops = 4, 0
+    while pred[node] >= 0 and hops < 100:
+        node, hops = int(pred[node]), hops + 1
+    assert node == goal
+
+
+def test_plan_with_goal_costs_prefers_the_confident_goal():
+    g = ContextGraph.from_labels(np.array([F] * 20), None)
+    dist, _ = g.plan([0, 20], goal_costs=[0.0, 50.0])
+    assert dist[15] == pytest.approx(15.0)  # 15 steps to goal 0 beats 5 + 50 to goal 20
+    assert g.waypoint(15, g.plan([0])[1], lookahead=3.0) == 12
+
+
+def test_plan_needs_a_goal():
+    g = ContextGraph.from_labels(np.array([F] * 5), None)
+    with pytest.raises(ValueError, match="at least one goal"):
+        g.plan([])
