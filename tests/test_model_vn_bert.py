@@ -1,9 +1,9 @@
-"""VN-Bert shapes, masking, context order handling and the inference rule."""
+"""VN-Bert shapes, masking, context order handling, the empty context (NOLO-C) and eq. (4)."""
 
 import pytest
 import torch
 
-from nolo.model.vn_bert import NO_ACTION, StepOutput, VNBert, VNBertConfig, allowed_actions, select_action
+from nolo.model.vn_bert import NO_ACTION, VNBert, VNBertConfig, allowed_actions
 
 torch.set_num_threads(1)
 
@@ -133,9 +133,8 @@ def test_context_longer_than_config_is_refused():
         model.encode_context(model.embed_frames(ctx_feat), ctx_act)
 
 
-@pytest.mark.parametrize("context_cue", [False, True])
-def test_gradients_reach_every_trainable_part(context_cue):
-    cfg = tiny_cfg(context_cue=context_cue)
+def test_gradients_reach_every_trainable_part():
+    cfg = tiny_cfg()
     model = VNBert(cfg).train()
     ctx_feat, ctx_act, obs, goal = make_inputs(cfg)
     e = model.embed_frames(ctx_feat)
@@ -161,21 +160,30 @@ def test_polyak_update_and_target_stays_in_eval_mode():
         torch.testing.assert_close(t, 0.75 * b + 0.25 * o)
 
 
-def test_select_action_masks_q_with_the_policy():
+def test_allowed_actions_is_eq_4():
     logits = torch.log(torch.tensor([[0.5, 0.3, 0.2] + [1e-6] * 6]))
-    q = torch.tensor([[1.0, 5.0, 10.0] + [100.0] * 6])
-    term = torch.tensor([[0.0, 3.0]])
-    out = StepOutput(logits, torch.zeros(1, 4), q, term)
-    action, stop = select_action(out, beta=0.5, epsilon=1.0)
-    assert action.item() == 1 and stop.item()  # Q's best allowed action; stop prob 0.95 > 0.5
-    assert allowed_actions(logits, 0.5)[0, :3].tolist() == [True, True, False]
-    g = torch.Generator().manual_seed(0)
-    acts = torch.cat([select_action(out, epsilon=0.0, generator=g)[0] for _ in range(50)])
-    assert len(set(acts.tolist())) > 3  # epsilon 0: uniformly random
-    # a BC run ranks the allowed actions by its policy (its Q head never trained)
-    assert select_action(out, beta=0.5, epsilon=1.0, rank_by="policy")[0].item() == 0
-    with pytest.raises(ValueError, match="rank_by"):
-        select_action(out, rank_by="value")
+    assert allowed_actions(logits, 0.5)[0].tolist() == [True, True] + [False] * 7
+
+
+def test_the_empty_context_runs_a_model_trained_with_a_video():
+    """NOLO-C as the paper evaluates it: the trained model, no video. One empty-frame token in
+    place of the context; a model trained without context keeps its learned null token."""
+    cfg = tiny_cfg()
+    model = VNBert(cfg).eval()
+    ctx_feat, ctx_act, obs, goal = make_inputs(cfg, G=1, B=1)
+    with torch.no_grad():
+        empty = model.empty_context(2)
+        full = model.encode_context(model.embed_frames(ctx_feat), ctx_act)
+        out_empty = model.step(empty.select(torch.tensor([0])), empty.h0[:1], model.embed_frames(obs[:, 0]), goal)
+        out_full = model.step(full, full.h0, model.embed_frames(obs[:, 0]), goal)
+    assert empty.tokens.shape == (2, 1, cfg.hidden) and empty.mask.all() and torch.isfinite(out_empty.logits).all()
+    assert not torch.allclose(out_empty.logits, out_full.logits)  # the video changes what it does
+    blind = VNBert(tiny_cfg(use_context=False)).eval()
+    with torch.no_grad():
+        a = blind.empty_context(1)
+        b = blind.encode_context(blind.embed_frames(ctx_feat), ctx_act)  # the video is ignored
+    torch.testing.assert_close(a.h0, b.h0)
+    torch.testing.assert_close(a.tokens, b.tokens)
 
 
 def test_a_pretrained_visual_encoder_keeps_its_weights():
@@ -190,55 +198,3 @@ def test_a_pretrained_visual_encoder_keeps_its_weights():
         torch.testing.assert_close(v, before[k])
     feats = model.embed_frames(torch.rand(2, 3, 3, 16, 16))
     assert feats.shape == (2, 3, 16)
-
-
-# ---- retrieval cue (model.context_cue)
-
-
-def test_context_cue_config_needs_the_context_and_one_feature_space():
-    with pytest.raises(ValueError, match="use_context"):
-        tiny_cfg(context_cue=True, use_context=False)
-    with pytest.raises(ValueError, match="same goal_encoder"):
-        tiny_cfg(context_cue=True, goal_encoder="efficientnet_lite0")
-    with pytest.raises(ValueError, match="frozen"):
-        tiny_cfg(context_cue=True, visual_mode="finetune")
-
-
-def test_context_cue_reads_the_video_at_the_matched_frames():
-    cfg = tiny_cfg(context_cue=True)
-    model = VNBert(cfg).eval()
-    ctx_feat, _, _, _ = make_inputs(cfg, G=1, L=12)
-    acts = torch.tensor([[0, 1, 2, 3, 4, 5, 6, 7, 8, 0, 1, NO_ACTION]])
-    with torch.no_grad():
-        model.cue_log_temperature.fill_(-10.0)  # a hard match
-        mem = model.encode_context(model.embed_frames(ctx_feat), acts)
-        obs, goal = model.embed_frames(ctx_feat[:, 3]), ctx_feat[:, 6]  # observation = frame 3, goal = frame 6
-        state_cue, candidate_cue = model.retrieval_cue(mem, obs, goal)
-    here, path = state_cue[0, :10], state_cue[0, 10:20]
-    ahead, best_obs, best_goal = state_cue[0, 20:].tolist()
-    torch.testing.assert_close(here, torch.nn.functional.one_hot(torch.tensor(3), 10).float())
-    # the video's actions from the observation's frame up to the goal's: frames 3, 4, 5
-    expected = torch.zeros(10)
-    expected[[3, 4, 5]] = 1 / 3
-    torch.testing.assert_close(path, expected, atol=1e-4, rtol=0)
-    assert ahead == pytest.approx(3 / 11, abs=1e-4) and best_obs == pytest.approx(1.0) and best_goal == pytest.approx(1.0)
-    torch.testing.assert_close(candidate_cue[0], torch.stack([here[:9], path[:9]], -1))
-    with torch.no_grad():  # goal earlier in the video than the observation: behind, and no path
-        state_cue, _ = model.retrieval_cue(mem, model.embed_frames(ctx_feat[:, 8]), ctx_feat[:, 2])
-    assert state_cue[0, 20] == pytest.approx(-6 / 11, abs=1e-4) and state_cue[0, 10:20].abs().sum() < 1e-3
-
-
-def test_context_cue_ignores_masked_frames_and_survives_select():
-    cfg = tiny_cfg(context_cue=True)
-    model = VNBert(cfg).eval()
-    ctx_feat, ctx_act, _, _ = make_inputs(cfg, G=1, L=12)
-    mask = torch.ones(1, 12, dtype=torch.bool)
-    mask[0, 3] = False
-    with torch.no_grad():
-        model.cue_log_temperature.fill_(-10.0)
-        mem = model.encode_context(model.embed_frames(ctx_feat), ctx_act, mask).select(torch.tensor([0, 0]))
-        state_cue, _ = model.retrieval_cue(mem, model.embed_frames(ctx_feat[[0, 0], 3]), ctx_feat[[0, 0], 6])
-    assert mem.cue_keys.shape[0] == 2 and mem.cue_position.shape == (2, 12)
-    assert state_cue[:, 21].max() < 0.999  # the masked copy of the observation is not found
-    assert mem.cue_position[0, -1] == pytest.approx(1.0)
-

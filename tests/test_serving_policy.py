@@ -137,7 +137,7 @@ def test_stop_threshold_defaults_to_the_runs_own(run):
     assert NoloPolicy(run_dir).stop_threshold == 1.0 and NoloPolicy(run_dir, stop_threshold=0.3).stop_threshold == 0.3
     assert default_stop_threshold(make_config("cpu", "train.horizon_min=2")) == 0.5
     assert default_stop_threshold(make_config("cpu")) == 1.0
-    assert default_stop_threshold(make_config("cpu", "model.termination_from=view")) == 0.5
+    assert default_stop_threshold(make_config("cpu", "experiment.termination_from=view")) == 0.5
     # evaluating it under the Habitat rule (success needs a STOP) says so
     from nolo.evaluation.api import _warn_policies_that_never_stop
 
@@ -230,14 +230,103 @@ def test_bc_runs_rank_allowed_actions_by_the_policy(run, tmp_path):
     assert policy.last_semantic == int(logits.argmax()) or policy.last_semantic is None
 
 
-def test_a_run_with_the_retrieval_cue_trains_saves_and_acts(run, tmp_path):
-    root, _ = run
-    cue = tmp_path / "cue"
-    train("cpu", root, cue, TINY_OVERRIDES + " train.labels=ground_truth train.steps=2 model.context_cue=true")
-    policy = NoloPolicy(cue)
-    assert policy.model.cfg.context_cue
-    sc = Dataset(root).scenes()[0]
-    frames = sc.frames()
-    policy.reset(frames, frames[-1], context_actions=sc.actions)
-    assert policy.memory.cue_keys is not None
-    assert policy.act(frames[0]) in {int(a) for a in Action}
+def test_select_action_is_the_appendix_rule():
+    from nolo.model.vn_bert import StepOutput
+    from nolo.serving.policy import select_action
+
+    logits = torch.log(torch.tensor([[0.5, 0.3, 0.2] + [1e-6] * 6]))  # A^0.5 = {0, 1}
+    q = torch.tensor([[1.0, 5.0, 10.0] + [100.0] * 6])
+    out = StepOutput(logits, torch.zeros(1, 4), q, torch.tensor([[3.0, 0.0]]))
+    rng = np.random.default_rng(0)
+    assert select_action(out, rng, beta=0.5, epsilon=1.0) == (1, pytest.approx(0.0474, abs=1e-3))  # Q's best allowed
+    assert select_action(out, rng, epsilon=1.0, rank_by="policy")[0] == 0  # a BC run: the policy's best
+    explored = {select_action(out, rng, epsilon=0.0)[0] for _ in range(50)}
+    assert explored == {0, 1}  # exploring stays inside A^beta
+    stopping = StepOutput(logits, torch.zeros(1, 4), q, torch.tensor([[0.0, 3.0]]))
+    state = rng.bit_generator.state
+    assert select_action(stopping, rng, stop_threshold=0.5)[0] is None
+    assert rng.bit_generator.state == state  # a STOP draws nothing
+    with pytest.raises(ValueError, match="rank_by"):
+        select_action(out, rng, rank_by="value")
+
+
+def drive(policy, scene, goal_index, seed, steps=30, reset=None):
+    """The runner's way: reset with the episode's seed (reset_policy), then act on each frame."""
+    frames = scene.frames()
+    if reset is None:
+        policy.reset(frames, frames[goal_index], scene.actions, seed=seed)
+    else:
+        reset(policy, frames, frames[goal_index], scene.actions, seed)
+    return [int(policy.act(frames[(goal_index + 7 * t) % len(frames)])) for t in range(steps)]
+
+
+def test_the_evaluation_path_and_the_serving_path_choose_the_same_actions(run):
+    from nolo.evaluation.policies import make_policy
+    from nolo.evaluation.runner import episode_seed, reset_policy
+
+    root, run_dir = run
+    scenes = Dataset(root).scenes()
+    for extra in ({}, {"epsilon": 0.6}):
+        evaluated = make_policy({"kind": "nolo", "run_dir": str(run_dir), **extra})
+        served = NoloPolicy(run_dir, **extra)
+        assert type(evaluated) is NoloPolicy
+        runs = []
+        for scene in scenes:
+            for goal_index in (5, 30):
+                seed = episode_seed(f"{scene.scene_id}-{goal_index}", 0)
+                a = drive(evaluated, scene, goal_index, seed, reset=reset_policy)
+                b = drive(served, scene, goal_index, seed)
+                assert a == b
+                runs.append(a)
+        if extra:  # exploring: the episode seed decides the draws, so another seed acts otherwise
+            other = [drive(served, scenes[0], 5, s) for s in range(4)]
+            assert len({tuple(o) for o in other}) > 1
+
+
+def test_nolo_c_is_the_same_run_evaluated_without_its_video(run):
+    from nolo.evaluation.api import parse_methods
+    from nolo.evaluation.policies import make_policy
+
+    root, run_dir = run
+    scenes = Dataset(root).scenes()
+    spec = parse_methods([f"NOLO-C=nolo:run_dir={run_dir},use_context=false"])["NOLO-C"][0]
+    blind = make_policy(spec)
+    assert blind.use_context is False
+    encodes = counting(blind, "encode_context")
+    a, b = (drive(blind, sc, 10, seed=3) for sc in scenes)  # two different videos, the same goal frame index
+    frames = scenes[0].frames()
+    blind.reset(scenes[1].frames(), frames[10], scenes[1].actions, seed=3)
+    other_video = [int(blind.act(frames[(10 + 7 * t) % len(frames)])) for t in range(30)]
+    assert other_video == a  # the video changes nothing
+    assert encodes == [] and blind.context_encodings == 1  # the empty context, computed once
+    torch.testing.assert_close(blind.memory.h0, blind.model.empty_context(1).h0)
+    blind.reset(None, frames[10])  # no video at all is fine
+    assert blind.act(frames[0]) in (0, 1, 2, 3)
+    with pytest.raises(ValueError, match="use_context"):
+        NoloPolicy(run_dir, use_context="no")
+
+
+def test_the_recurrent_state_can_restart_every_k_steps(run):
+    root, run_dir = run
+    scene = Dataset(root).scenes()[0]
+    frames, actions = scene.frames(), scene.actions
+    policy = NoloPolicy(run_dir, stop_threshold=1.0, state_reset_every=3)
+    inputs = []
+    original = policy.model.step
+
+    def spy(memory, state, obs, goal):
+        inputs.append(state.clone())
+        return original(memory, state, obs, goal)
+
+    policy.model.step = spy
+    policy.reset(frames, frames[-1], actions, seed=0)
+    for t in range(10):
+        policy.act(frames[t])
+    h0 = policy.memory.h0
+    restarted = [t for t, s in enumerate(inputs) if torch.equal(s, h0)]
+    assert len(inputs) == 10 and restarted == [0, 3, 6, 9]
+    plain = NoloPolicy(run_dir, stop_threshold=1.0)
+    assert plain.state_reset_every is None  # the default never restarts it
+    for bad in (0, -2, 2.5, True):
+        with pytest.raises(ValueError, match="state_reset_every"):
+            NoloPolicy(run_dir, state_reset_every=bad)

@@ -30,7 +30,7 @@ def test_overrides_are_typed():
     "override, message",
     [
         ("model.hiden=3", "unknown setting 'model.hiden'"),
-        ("hidden=3", "must start with 'model.' or 'train.'"),
+        ("hidden=3", "must start with 'model.', 'train.' or 'experiment.'"),
         ("model.hidden", "not of the form"),
         ("model.hidden=big", "cannot read 'big' as int"),
         ("train.bc_only=maybe", "cannot read 'maybe' as bool"),

@@ -9,15 +9,7 @@ import torch
 from nolo.actions import to_semantic
 from nolo.data.dataset import Dataset
 from nolo.training import Trainer, load_policy, make_config, train
-from nolo.training.data import (
-    Sampler,
-    TrainingData,
-    context_without_observed,
-    dedup_indices,
-    far_context_tokens,
-    moving_frames,
-    select_context,
-)
+from nolo.training.data import Sampler, TrainingData, dedup_indices, moving_frames, select_context
 from tests.helpers.tiny_runs import TINY_OVERRIDES, make_tiny_dataset
 
 torch.set_num_threads(1)
@@ -104,77 +96,6 @@ def test_samples_of_random_length_are_front_padded(tiny_root):
     assert batch["done"][:, -1].eq(1).all()
     with pytest.raises(ValueError, match="horizon_min"):
         make_config("cpu", tiny("train.horizon_min=9"))
-
-
-def test_observed_frames_can_be_hidden_from_each_samples_context(tiny_root, tmp_path):
-    cfg = make_config("cpu", tiny("train.hide_observed=2 train.steps=2 model.context_cue=true"))
-    batch = Sampler(TrainingData(cfg, tiny_root, log=lambda m: None), cfg, seed=0).sample(16)
-    mask = context_without_observed(batch, cfg.train.horizon, 2)
-    frame = batch["ctx_index"][batch["group"]]
-    goal = batch["goal_index"][:, None]
-    observed = (frame >= goal - cfg.train.horizon - 2) & (frame < goal)
-    assert mask.shape == frame.shape and observed.any()
-    assert not (mask & observed).any()  # no observed frame is left
-    assert torch.equal(mask, batch["ctx_mask"][batch["group"]] & ~observed)  # nothing else is hidden
-    with pytest.raises(ValueError, match="hide_observed"):
-        make_config("cpu", tiny("train.hide_observed=-1"))
-    result = train("cpu", tiny_root, tmp_path / "run", tiny("train.hide_observed=2 train.steps=2 model.context_cue=true"))
-    assert result["step"] == 2 and np.isfinite(result["history"][-1]["total"])
-
-
-def test_negative_goals_are_far_frames_never_reached(tiny_root, tmp_path):
-    cfg = make_config("cpu", tiny("train.negative_goals=0.5 train.steps=2"))
-    data = TrainingData(cfg, tiny_root, log=lambda m: None)
-    sampler, h = Sampler(data, cfg, seed=0), cfg.train.horizon
-    batch = sampler.sample(32)
-    done, terminal = batch["done"], batch["terminal"]
-    assert terminal[:, -1].eq(1).all() and terminal[:, :-1].eq(0).all()  # every sample ends on its last step
-    assert done[:, :-1].eq(0).all() and torch.equal(batch["reward"], done)
-    reached = done[:, -1].bool()
-    assert 0 < reached.sum() < 32  # both kinds in one batch (p = 0.5, 32 draws)
-    for i in range(32):
-        sd = data.scenes[int(batch["scene_index"][batch["group"][i]])]
-        end = int(batch["goal_index"][i])
-        same = (sd.goal == batch["goal"][i]).all(1).nonzero().ravel().tolist()
-        if reached[i]:
-            assert end in same
-        else:  # a frame at least `horizon` from the observation window [end - h, end]
-            assert any(j < end - 2 * h or j > end + h for j in same)
-    # the window's neighbourhood covering the whole video: the farthest end is taken
-    assert sampler._far_frame(10, 2, 8, 5) in (0, 9) and sampler._far_frame(10, 6, 8, 5) == 0
-    assert sampler._far_frame(10, 1, 3, 5) == 9
-    with pytest.raises(ValueError, match="negative_goals"):
-        make_config("cpu", tiny("train.negative_goals=1.0"))
-    result = train("cpu", tiny_root, tmp_path / "run", tiny("train.negative_goals=0.5 train.steps=2"))
-    assert result["step"] == 2 and np.isfinite(result["history"][-1]["total"])
-
-
-def test_a_view_termination_head_reads_only_goal_and_view_and_gets_far_negatives(tiny_root, tmp_path):
-    extra = "model.termination_from=view train.termination_negatives=3 train.steps=3"
-    cfg = make_config("cpu", tiny(extra))
-    batch = Sampler(TrainingData(cfg, tiny_root, log=lambda m: None), cfg, seed=0).sample(16)
-    rows, tokens, weight = far_context_tokens(batch, cfg.train.horizon, 3)
-    assert rows.tolist() == [b for b in range(16) for _ in range(3)]
-    frame = batch["ctx_index"][batch["group"][rows], tokens]
-    far = (frame - batch["goal_index"][rows]).abs() > cfg.train.horizon
-    assert batch["ctx_mask"][batch["group"][rows], tokens].all()
-    assert torch.equal(far.float() * weight, weight) and weight.sum() > 0  # every weighted pair is far
-
-    from nolo.training.trainer import build_model
-
-    model = build_model(cfg, pretrained=False).eval()
-    state = torch.randn(2, cfg.model.hidden)
-    view, goal = torch.randn(2, cfg.model.visual_dim), torch.randn(2, cfg.model.goal_dim)
-    # no step count can leak in: the recurrent state does not change the stop logits
-    assert torch.equal(model.termination(state, view, goal), model.termination(-state, view, goal))
-    assert not torch.equal(model.termination(state, view, goal), model.termination(state, -view, goal))
-
-    result = train("cpu", tiny_root, tmp_path / "run", tiny(extra))
-    assert result["step"] == 3 and all(np.isfinite(h["termination_far"]) for h in result["history"])
-    with pytest.raises(ValueError, match="termination_from"):
-        make_config("cpu", tiny("model.termination_from=goal"))
-    with pytest.raises(ValueError, match="view termination head"):
-        make_config("cpu", tiny("train.termination_negatives=2"))
 
 
 def test_short_run_learns_and_writes_its_artifacts(tiny_root, tmp_path):
@@ -270,25 +191,33 @@ def test_missing_labels_and_short_videos_are_reported(tiny_root, tmp_path):
 
 
 @pytest.mark.parametrize("extra", ["", "model.visual_mode=finetune model.context_select=dedup"])
-def test_navigation_policy_acts_from_a_run_folder(tiny_root, tmp_path, extra):
+def test_the_policy_acts_from_a_run_folder(tiny_root, tmp_path, extra):
     from nolo.actions import Action
-    from nolo.training.inference import NavigationPolicy
+    from nolo.serving import NoloNetwork, NoloPolicy
 
     train("cpu", tiny_root, tmp_path / "r", tiny("train.steps=1 " + extra))
     scene = Dataset(tiny_root).scenes()[0]
     frames = scene.frames()
-    policy = NavigationPolicy(tmp_path / "r", epsilon=1.0)
+    policy = NoloPolicy(tmp_path / "r", epsilon=1.0, stop_threshold=1.0, update_every_frame=False, unstick=False)
     with pytest.raises(ValueError, match="reset"):
-        policy.act(frames[0], frames[-1])
-    policy.reset(frames, scene.actions)
-    steps = [policy.act(frames[t], frames[-1]) for t in range(3)]
-    for s in steps:
-        assert 0 <= s.semantic < 9 and s.action in (Action.MOVE_FORWARD, Action.TURN_LEFT, Action.TURN_RIGHT)
-        assert s.repeat == s.semantic % 3 + 1 and 0 <= s.stop_probability <= 1
-    policy.reset(frames, scene.actions)  # a new episode starts from h_0 again: same decisions
-    assert [policy.act(frames[t], frames[-1]).semantic for t in range(3)] == [s.semantic for s in steps]
+        policy.act(frames[0])
+    policy.reset(frames, frames[-1], scene.actions)
+    steps = []
+    for t in range(3):
+        policy._pending = []  # one decision per frame
+        steps.append((policy.act(frames[t]), policy.last_semantic, policy.last_stop_probability))
+    for action, semantic, p_stop in steps:
+        assert 0 <= semantic < 9 and action in (Action.MOVE_FORWARD, Action.TURN_LEFT, Action.TURN_RIGHT)
+        assert action == semantic // 3 and 0 <= p_stop <= 1
+    policy.reset(frames, frames[-1], scene.actions)  # a new episode starts from h_0 again: same decisions
+    again = []
+    for t in range(3):
+        policy._pending = []
+        policy.act(frames[t])
+        again.append(policy.last_semantic)
+    assert again == [s for _, s, _ in steps]
     with pytest.raises(ValueError, match="N-1 actions"):
-        policy.reset(frames, scene.actions[:-2])
+        NoloNetwork(tmp_path / "r").encode_context(frames, scene.actions[:-2])
 
 
 def test_held_out_evaluation_is_logged_and_does_not_disturb_training(tiny_root, tmp_path):

@@ -28,6 +28,7 @@ import numpy as np
 import torch
 
 from nolo.actions import ACTION_NAMES
+from nolo.experimental.training import hidden_observed_memory
 from nolo.model.vn_bert import allowed_actions
 from nolo.training.data import Sampler, TrainingData, batch_memory
 from nolo.training.trainer import load_policy
@@ -57,7 +58,7 @@ def main() -> None:
     torch.set_num_threads(1)
     model, cfg = load_policy(args.run_dir)
     cfg.train.split = args.split
-    cfg.train.negative_goals = 0.0  # score the policy on goals it is meant to reach
+    cfg.experiment.negative_goals = 0.0  # score the policy on goals it is meant to reach (the plain Sampler)
     trained_horizon = cfg.train.horizon
     if args.horizon is not None:
         cfg.train.horizon, cfg.train.horizon_min = args.horizon, None
@@ -70,7 +71,10 @@ def main() -> None:
         for _ in range(args.batches):
             b = sampler.sample(args.batch_size, augment=False)
             ctx_e = model.embed_frames(b["ctx_inputs"])
-            memory = batch_memory(model, b, ctx_e, cfg.train.horizon, args.hide_observed)
+            if args.hide_observed is None:
+                memory = batch_memory(model, b, ctx_e)
+            else:
+                memory = hidden_observed_memory(model, b, ctx_e, cfg.train.horizon, args.hide_observed)
             valid = b["valid"]  # real (not padded) steps of shorter samples
             goal = b["goal"].roll(1, 0) if args.shuffle_goals else b["goal"]
             out = model.unroll(memory, model.embed_frames(b["obs_inputs"]), goal, valid=valid)

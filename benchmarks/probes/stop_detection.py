@@ -3,7 +3,7 @@
     .venv/bin/python benchmarks/probes/stop_detection.py RUN_DIR DATASET [--family apartments]
         [--split unseen_room] [--max-scenes N]
 
-For a run trained with ``model.termination_from=view`` (the head reads only the goal and the
+For a run trained with ``experiment.termination_from=view`` (the head reads only the goal and the
 current view), every context frame of every test scene is paired with every goal image of
 that scene, the head's stop probability is computed, and it is scored against the
 simulator's ground truth: is the frame in the goal object's success region (visible on
@@ -71,7 +71,7 @@ def score_scenes(model, cfg, scenes) -> tuple[np.ndarray, np.ndarray, np.ndarray
         goals_visual = goals if same else encode_frames(visual, resize_frames(images, m.image_size))
         for g, feat, feat_v in zip(scene.goals, goals, goals_visual, strict=True):
             inside.append(region[:, scene.object_column(g.object_id)])
-            prob.append(model.termination(None, view, feat.expand(len(view), -1)).softmax(-1)[:, 1].numpy())
+            prob.append(model.stop_logits(None, view, feat.expand(len(view), -1)).softmax(-1)[:, 1].numpy())
             cosine.append((unit @ F.normalize(feat_v - mean, dim=0)).numpy())
         print(f"[{i + 1}/{len(scenes)}] {scene.scene_id}", file=sys.stderr)
     return np.concatenate(inside), np.concatenate(prob), np.concatenate(cosine)
@@ -94,9 +94,9 @@ def main(argv: list[str] | None = None) -> int:
         model, cfg = load_policy(args.run_dir)
     except (OSError, ValueError) as exc:
         ap.error(f"cannot load the run: {exc}")
-    if cfg.model.termination_from != "view":
+    if cfg.experiment.termination_from != "view":
         ap.error("the run's termination head reads the recurrent state (model.termination_from=state); "
-                 "this probe scores a view head (model.termination_from=view)")
+                 "this probe scores a view head (experiment.termination_from=view, formerly model.termination_from=view)")
     scenes = Dataset(args.dataset).scenes(family=args.family, split=args.split)[: args.max_scenes]
     if not scenes:
         ap.error(f"no {args.family} scenes of split {args.split!r} in {args.dataset}")

@@ -1,5 +1,6 @@
-"""The policy protocol the evaluation runner drives, the random baseline, and the registry
-that builds any method from a JSON-able spec (so worker processes can rebuild it).
+"""The episode protocol the evaluation runner drives (EpisodePolicy), the random baseline, and
+the registry that builds any method from a JSON-able spec (so worker processes can rebuild it).
+A trained run is kind "nolo": nolo.serving.policy.NoloPolicy, the same class a robot serves.
 
     policy.reset(context_frames, goal_image, context_actions=None, seed=None)   # per episode
     action = policy.act(observation_frame)                                    # primitive code
@@ -20,7 +21,9 @@ from nolo.actions import MOVEMENT_ACTIONS
 
 
 @runtime_checkable
-class Policy(Protocol):
+class EpisodePolicy(Protocol):
+    """What every evaluated method implements: NoloPolicy, RandomPolicy, the baselines."""
+
     def reset(self, context_frames, goal_image, context_actions=None, seed: int | None = None) -> None: ...
 
     def act(self, observation) -> int: ...
@@ -66,8 +69,9 @@ def _import_factory(path: str):
 def make_policy(spec: dict[str, Any]):
     """Build a policy from {"kind": ..., **constructor arguments}.
 
-    kinds: random (seed), nolo (run_dir, beta, epsilon, stop_threshold, seed, label_backend,
-    device), topological (see TopologicalPolicy), lmm (see LMMPolicy: endpoint, model, api_key),
+    kinds: random (seed), nolo (NoloPolicy: run_dir, beta, epsilon, stop_threshold, seed,
+    label_backend, device, rank_by, unstick, update_every_frame, use_context=false for NOLO-C
+    as the paper evaluates it, state_reset_every), topological (see TopologicalPolicy), lmm (see LMMPolicy: endpoint, model, api_key),
     import (factory="package.module:callable" plus its keyword arguments: any policy class or
     function importable in a worker process).
     The key "labels" (which context labels the runner passes) is not a constructor argument.

@@ -1,7 +1,7 @@
 """The VN-Bert policy network and its frame encoders."""
 
 from nolo.model.encoders import ENCODERS, FeatureCache, build_encoder, build_goal_encoder, encoder_output_dim
-from nolo.model.vn_bert import ContextMemory, StepOutput, VNBert, VNBertConfig, allowed_actions, select_action
+from nolo.model.vn_bert import ContextMemory, StepOutput, VNBert, VNBertConfig, allowed_actions
 
 __all__ = [
     "ENCODERS",
@@ -14,5 +14,4 @@ __all__ = [
     "build_encoder",
     "build_goal_encoder",
     "encoder_output_dim",
-    "select_action",
 ]

@@ -24,7 +24,6 @@ Each step t (``step``), with fixed e^c:
     cand_att = softmax(logits) . X[1:]
     h_{t+1}  = LN(Linear(concat(tanh(Linear(X[0])), LN(ctx_att * cand_att))))
     Q_t      = MLP(h_{t+1})        termination_t = Linear(h_{t+1})   (2 logits)
-                                   (or MLP(e^g, e^s_t) with model.termination_from="view")
 
 This is the Recurrent-VLN-BERT recipe the authors followed: the context is never updated
 after initialisation, so its per-layer keys and values are computed once (``ContextMemory``)
@@ -36,10 +35,13 @@ Differences from the authors' network, on purpose:
 - The context can be shortened (``context_length`` / ``context_select``) so it trains on a CPU.
 - The temporal utility head is an MLP with spectral norm, as in the authors' code (the paper
   mentions 1-D self-attention too).
-- An optional termination head that sees only the goal and the current view
-  (``termination_from="view"``), so it cannot learn to count steps.
-- An optional retrieval cue (``context_cue``, off by default): each step is told what the video
-  did at the frames most like the observation and the goal (``retrieval_cue``).
+- NOLO-C as the paper evaluates it (the trained model, no video) runs on ``empty_context``.
+
+Experiments measured against this model (a retrieval cue, a termination head on the view)
+live in nolo.experimental, as a subclass; nothing here depends on them.
+
+The inference rule of the paper's appendix (A^beta, epsilon-greedy by Q) is applied by the
+one policy class, nolo.serving.policy.NoloPolicy; ``allowed_actions`` below is eq. (4).
 """
 
 from __future__ import annotations
@@ -63,10 +65,6 @@ ACTION_VOCAB = NUM_SEMANTIC_ACTIONS + 1
 
 CONTEXT_SELECT = ("all", "uniform", "dedup")
 VISUAL_MODES = ("frozen", "finetune")
-TERMINATION_FROM = ("state", "view")
-# retrieval cue (model.context_cue): action at the observation's match, actions on the way to the
-# goal's match (ACTION_VOCAB each), goal ahead/behind, best observation and goal similarity
-CUE_DIM = 2 * ACTION_VOCAB + 3
 
 
 @dataclass
@@ -102,19 +100,6 @@ class VNBertConfig:
     """False gives the NOLO-C ablation: no context video, a single learned null memory token instead."""
     context_positional: bool = False
     """Add a learned positional embedding over context tokens (authors: none; the context is a set)."""
-    context_cue: bool = False
-    """Give every step a retrieval cue from the context (not in the paper; off by default). The
-    observation and the goal are matched to the context frames by the cosine similarity of their
-    embeddings e^s; the step is told the pseudo action the video took at the frame most like the
-    observation, the actions the video took from there to the frame most like the goal, whether
-    the goal comes later in the video, and how good both matches are. Needs the context
-    (``use_context``) and goal features from the frame encoder (frozen mode, same encoder)."""
-    termination_from: str = "state"
-    """What the termination head reads. "state": the recurrent state h_{t+1}, as the paper
-    (delta(d_t | g, o_t, T) through the state). Trained on hindsight samples whose goal always
-    comes the same number of steps after h_0, that head can count steps instead of recognising
-    the goal. "view": only the goal e^g and the current view e^s_t (a small matching MLP), which
-    cannot count; pair it with ``train.termination_negatives``."""
     context_length: int = 900
     """Context tokens kept per video (also the size of the positional table). Videos that are
     shorter are padded and masked."""
@@ -201,17 +186,6 @@ class VNBertConfig:
             raise ValueError(f"model.n_sa_layers must be >= 0, got {self.n_sa_layers}")
         if not 0.0 <= self.dropout < 1.0 or not 0.0 <= self.q_dropout < 1.0:
             raise ValueError("model.dropout and model.q_dropout must be in [0, 1)")
-        if self.termination_from not in TERMINATION_FROM:
-            raise ValueError(f"model.termination_from must be one of {TERMINATION_FROM}, got {self.termination_from!r}")
-        if self.context_cue and not self.use_context:
-            raise ValueError("model.context_cue needs the context video (model.use_context=true)")
-        if self.context_cue and (
-            self.visual_mode != "frozen" or (self.goal_encoder, self.goal_weights) != (self.visual_encoder, self.visual_weights)
-        ):
-            raise ValueError(
-                "model.context_cue compares goal and frame features, so it needs visual_mode 'frozen' "
-                "and the same goal_encoder / goal_weights as visual_encoder / visual_weights"
-            )
         self.utility_hidden = tuple(int(x) for x in self.utility_hidden)
 
     def to_dict(self) -> dict[str, Any]:
@@ -347,23 +321,6 @@ class UtilityHead(nn.Module):
         return self.net(e).squeeze(-1)
 
 
-class ViewTermination(nn.Module):
-    """Termination logits from the goal and the current view alone (``termination_from="view"``):
-    MLP(concat(g, v, g * v)) with g = Linear(LN(e^g)), v = e^s_t. No recurrent state goes in, so
-    the head has no step count to fall back on; the product term makes "view matches goal" easy
-    to express."""
-
-    def __init__(self, goal_dim: int, visual_dim: int, hidden: int):
-        super().__init__()
-        self.goal_proj = nn.Sequential(nn.LayerNorm(goal_dim), nn.Linear(goal_dim, visual_dim))
-        self.mlp = nn.Sequential(nn.Linear(3 * visual_dim, hidden), nn.ReLU(), nn.Linear(hidden, 2))
-
-    def forward(self, goal: Tensor, view: Tensor) -> Tensor:
-        """goal (..., goal_dim) raw goal features, view (..., visual_dim) e^s; returns (..., 2)."""
-        g = self.goal_proj(goal)
-        return self.mlp(torch.cat([g, view, g * view], -1))
-
-
 @dataclass
 class ContextMemory:
     """The encoded context of a batch of videos: fixed during an episode."""
@@ -372,26 +329,10 @@ class ContextMemory:
     mask: Tensor  # (G, L) bool, True = real token
     h0: Tensor  # (G, H) initial recurrent state
     kv: list[tuple[Tensor, Tensor]] = field(default_factory=list)  # per CA layer: (G, heads, L, hd) x 2
-    # retrieval cue inputs (model.context_cue only)
-    cue_keys: Tensor | None = None  # (G, L, visual_dim) unit-norm e^s of the context frames
-    cue_actions: Tensor | None = None  # (G, L, ACTION_VOCAB) one-hot pseudo action of each frame
-    cue_position: Tensor | None = None  # (G, L) place of each frame in the video, 0 (first) .. 1 (last)
 
     def select(self, index: Tensor) -> ContextMemory:
         """Rows ``index`` (B,), e.g. to share one encoded video among several samples."""
-
-        def rows(x: Tensor | None) -> Tensor | None:
-            return None if x is None else x[index]
-
-        return ContextMemory(
-            self.tokens[index],
-            self.mask[index],
-            self.h0[index],
-            [(k[index], v[index]) for k, v in self.kv],
-            rows(self.cue_keys),
-            rows(self.cue_actions),
-            rows(self.cue_position),
-        )
+        return ContextMemory(self.tokens[index], self.mask[index], self.h0[index], [(k[index], v[index]) for k, v in self.kv])
 
 
 @dataclass
@@ -439,15 +380,7 @@ class VNBert(nn.Module):
         )
         # Polyak-averaged copy of the Q head, the BCQ target network (authors: only the Q head).
         self.q_target = copy.deepcopy(self.q_head).requires_grad_(False)
-        if cfg.termination_from == "view":
-            self.termination_head = ViewTermination(cfg.goal_dim, cfg.visual_dim, cfg.q_hidden)
-        else:
-            self.termination_head = nn.Linear(H, 2)
-        if cfg.context_cue:
-            # softmax temperature of the frame matching, learned (log-parametrised, starts at 0.05)
-            self.cue_log_temperature = nn.Parameter(torch.tensor(math.log(0.05)))
-            self.cue_to_state = nn.Linear(CUE_DIM, H)
-            self.cue_to_candidate = nn.Linear(2, H)
+        self.termination_head = nn.Linear(H, 2)
         self.utility_head = UtilityHead(cfg.visual_dim, cfg.utility_hidden)
         self.register_buffer("candidate_ids", torch.arange(cfg.num_actions), persistent=False)
         for name, child in self.named_children():
@@ -495,18 +428,33 @@ class VNBert(nn.Module):
             raise ValueError(f"context visual shape {tuple(ctx_visual.shape)} does not match actions {(G, L)}")
         if L > self.cfg.context_length:
             raise ValueError(f"context has {L} tokens, model.context_length is {self.cfg.context_length}")
+        if not self.cfg.use_context:
+            return self.empty_context(G)  # NOLO-C trained without the video: it is ignored
         if ctx_mask is None:
             ctx_mask = torch.ones(G, L, dtype=torch.bool, device=ctx_actions.device)
+        # token = Linear(concat(e^s_t, tanh(E_a(a_t)))), authors' one-token-per-step layout
+        tokens = self.context_proj(torch.cat([ctx_visual, torch.tanh(self.action_embed(ctx_actions))], -1))
+        if self.context_pos is not None:
+            tokens = tokens + self.context_pos(torch.arange(L, device=tokens.device))
+        return self._self_attend(tokens, ctx_mask)
+
+    def empty_context(self, G: int = 1) -> ContextMemory:
+        """The memory of no context video (NOLO-C): a run trained without the video uses its
+        learned null token; a run trained with one gets a single empty frame (zero e^s, no action)
+        in place of the video, so cross-attention stays defined."""
         H = self.cfg.hidden
-        if self.cfg.use_context:
-            # token = Linear(concat(e^s_t, tanh(E_a(a_t)))), authors' one-token-per-step layout
-            tokens = self.context_proj(torch.cat([ctx_visual, torch.tanh(self.action_embed(ctx_actions))], -1))
-            if self.context_pos is not None:
-                tokens = tokens + self.context_pos(torch.arange(L, device=tokens.device))
-        else:
-            # NOLO-C: the video is ignored; one learned token keeps cross-attention well defined
+        if self.null_memory is not None:
             tokens = self.null_memory.expand(G, 1, H)
-            ctx_mask = torch.ones(G, 1, dtype=torch.bool, device=tokens.device)
+        else:
+            dev = self.sa_ln.weight.device
+            empty = torch.zeros(G, 1, self.cfg.visual_dim, device=dev)
+            no_action = torch.full((G, 1), NO_ACTION, dtype=torch.long, device=dev)
+            tokens = self.context_proj(torch.cat([empty, torch.tanh(self.action_embed(no_action))], -1))
+        return self._self_attend(tokens, torch.ones(G, 1, dtype=torch.bool, device=tokens.device))
+
+    def _self_attend(self, tokens: Tensor, ctx_mask: Tensor) -> ContextMemory:
+        """[e^c, h_0] = SA([tokens, h_init]), and every CA layer's keys and values of e^c."""
+        G, _, H = tokens.shape
         h_init = tokens.new_zeros(G, 1, H)  # zero state token, inserted at the back
         x = torch.cat([tokens, h_init], 1)
         mask = torch.cat([ctx_mask, ctx_mask.new_ones(G, 1)], 1)
@@ -515,52 +463,12 @@ class VNBert(nn.Module):
         x = self.sa_ln(x)
         ctx, h0 = x[:, :-1], x[:, -1]
         kv = [layer.cross.keys_values(ctx) for layer in self.ca_layers]
-        memory = ContextMemory(ctx, ctx_mask, h0, kv)
-        if self.cfg.context_cue:
-            memory.cue_keys = F.normalize(ctx_visual, dim=-1)
-            memory.cue_actions = F.one_hot(ctx_actions, ACTION_VOCAB).to(ctx_visual.dtype)
-            rank = (ctx_mask.cumsum(1) - 1).clamp_min(0).to(ctx_visual.dtype)  # kept frames stay in video order
-            memory.cue_position = rank / (ctx_mask.sum(1, keepdim=True) - 1).clamp_min(1)
-        return memory
-
-    # ---- the retrieval cue (model.context_cue; not in the paper)
-    def retrieval_cue(self, memory: ContextMemory, obs_visual: Tensor, goal: Tensor) -> tuple[Tensor, Tensor]:
-        """Soft-match the observation e^s_t and the goal (raw goal features, same encoder) to the
-        context frames. Returns the state cue (B, CUE_DIM) and the per-candidate cue (B, A, 2)."""
-        temperature = self.cue_log_temperature.exp()
-        invalid = ~memory.mask
-
-        def match(e: Tensor) -> tuple[Tensor, Tensor]:
-            sim = torch.einsum("bd,bld->bl", F.normalize(e, dim=-1), memory.cue_keys)
-            p = (sim / temperature).masked_fill(invalid, float("-inf")).softmax(-1)
-            return p, sim.masked_fill(invalid, -1.0).amax(-1)
-
-        p_obs, best_obs = match(obs_visual)
-        p_goal, best_goal = match(self.adapter(goal))
-        # the pseudo action the video took at the frame most like the observation
-        here = torch.einsum("bl,blk->bk", p_obs, memory.cue_actions)
-        # frames between the two matches: P(obs index <= i) * P(goal index > i)
-        between = p_obs.cumsum(-1) * (1.0 - p_goal.cumsum(-1))
-        path = torch.einsum("bl,blk->bk", between, memory.cue_actions) / between.sum(-1, keepdim=True).clamp_min(1e-6)
-        ahead = ((p_goal - p_obs) * memory.cue_position).sum(-1)  # > 0: the goal comes later in the video
-        state_cue = torch.cat([here, path, ahead[:, None], best_obs[:, None], best_goal[:, None]], -1)
-        A = self.cfg.num_actions
-        return state_cue, torch.stack([here[:, :A], path[:, :A]], -1)
+        return ContextMemory(ctx, ctx_mask, h0, kv)
 
     # ---- eq. (1), one recurrent step
     def step(self, memory: ContextMemory, state: Tensor, obs_visual: Tensor, goal: Tensor) -> StepOutput:
         """memory with B rows, state h_t (B, H), obs_visual e^s_t (B, visual_dim), goal e^g (B, goal_dim)."""
-        B = state.shape[0]
-        A = self.cfg.num_actions
-        act = self.action_embed(self.candidate_ids).unsqueeze(0).expand(B, A, -1)
-        goal_raw, goal = goal, self.goal_norm(goal)
-        cand_in = torch.cat([goal.unsqueeze(1).expand(B, A, -1), obs_visual.unsqueeze(1).expand(B, A, -1), act], -1)
-        state_token, candidates = state.unsqueeze(1), self.candidate_proj(cand_in)
-        if self.cfg.context_cue:
-            state_cue, candidate_cue = self.retrieval_cue(memory, obs_visual, goal_raw)
-            state_token = state_token + self.cue_to_state(state_cue).unsqueeze(1)
-            candidates = candidates + self.cue_to_candidate(candidate_cue)
-        x = torch.cat([state_token, candidates], 1)
+        x = self.step_tokens(memory, state, obs_visual, goal)
         n = len(self.ca_layers)
         for i, layer in enumerate(self.ca_layers):
             x, ctx_scores, self_scores = layer(x, memory.kv[i], memory.mask, need_scores=i == n - 1)
@@ -571,13 +479,20 @@ class VNBert(nn.Module):
         pooled = torch.tanh(self.state_pool(x[:, 0]))
         # element-wise-product fusion (the red circle of the paper's figure 2), then Linear + LN
         new_state = self.state_proj(torch.cat([pooled, self.fusion_ln(ctx_att * cand_att)], -1))
-        return StepOutput(logits, new_state, self.q_head(new_state), self.termination(new_state, obs_visual, goal_raw))
+        return StepOutput(logits, new_state, self.q_head(new_state), self.stop_logits(new_state, obs_visual, goal))
 
-    def termination(self, state: Tensor, obs_visual: Tensor, goal: Tensor) -> Tensor:
-        """Eq. (2)'s delta: stop logits (..., 2) from h_{t+1} ("state") or from the raw goal
-        features and e^s_t ("view", ``model.termination_from``)."""
-        if self.cfg.termination_from == "view":
-            return self.termination_head(goal, obs_visual)
+    def step_tokens(self, memory: ContextMemory, state: Tensor, obs_visual: Tensor, goal: Tensor) -> Tensor:
+        """X = [h_t, candidate_1 .. candidate_9] (B, 1 + A, H), with
+        candidate_k = LN(Linear(concat(LN(e^g), e^s_t, E_a(k))))."""
+        B, A = state.shape[0], self.cfg.num_actions
+        act = self.action_embed(self.candidate_ids).unsqueeze(0).expand(B, A, -1)
+        goal = self.goal_norm(goal)
+        cand_in = torch.cat([goal.unsqueeze(1).expand(B, A, -1), obs_visual.unsqueeze(1).expand(B, A, -1), act], -1)
+        return torch.cat([state.unsqueeze(1), self.candidate_proj(cand_in)], 1)
+
+    def stop_logits(self, state: Tensor, obs_visual: Tensor, goal: Tensor) -> Tensor:
+        """Eq. (2)'s delta(d_t | g, o_t, T): stop logits (..., 2) read from h_{t+1}, which has seen
+        the goal, the observation and the context (index 1 = stop)."""
         return self.termination_head(state)
 
     def unroll(self, memory: ContextMemory, obs_visual: Tensor, goal: Tensor, valid: Tensor | None = None) -> dict[str, Tensor]:
@@ -607,51 +522,10 @@ class VNBert(nn.Module):
             p_t.lerp_(p, tau)
 
 
-# --------------------------------------------------------------------------- inference rule
+# --------------------------------------------------------------------------- eq. (4)
 
 
 def allowed_actions(logits: Tensor, beta: float) -> Tensor:
     """A^beta of eq. (4): actions whose probability is more than beta times the most likely one's."""
     probs = logits.softmax(-1)
     return probs / probs.max(-1, keepdim=True).values > beta
-
-
-RANK_BY = ("q", "policy")
-
-
-def action_scores(out: StepOutput, rank_by: str) -> Tensor:
-    """What the allowed actions are ranked by: the Q head (BCQ, eq. 4) or the policy logits."""
-    if rank_by not in RANK_BY:
-        raise ValueError(f"rank_by must be one of {RANK_BY}, got {rank_by!r}")
-    return out.q if rank_by == "q" else out.logits
-
-
-def default_rank_by(bc_only: bool) -> str:
-    """BC runs never trained their Q head: rank by the policy; every other run by Q."""
-    return "policy" if bc_only else "q"
-
-
-def select_action(
-    out: StepOutput,
-    beta: float = 0.5,
-    epsilon: float = 0.999,
-    stop_threshold: float = 0.5,
-    generator: torch.Generator | None = None,
-    rank_by: str = "q",
-) -> tuple[Tensor, Tensor]:
-    """The paper's inference rule (appendix "Policy Inference").
-
-    With probability ``epsilon`` take the argmax of Q over A^beta, otherwise a uniformly random
-    semantic action; stop when the termination head's stop probability exceeds ``stop_threshold``.
-    ``rank_by="policy"`` ranks by the policy's own logits instead: a run trained without
-    Q-learning (BC) has an untrained Q head. Returns (semantic class (B,), stop (B,) bool).
-    """
-    allowed = allowed_actions(out.logits, beta)
-    score = action_scores(out, rank_by)
-    greedy = score.masked_fill(~allowed, float("-inf")).argmax(-1)
-    B, A = out.q.shape
-    rand = torch.randint(0, A, (B,), generator=generator, device=out.q.device)
-    explore = torch.rand(B, generator=generator, device=out.q.device) >= epsilon
-    action = torch.where(explore, rand, greedy)
-    stop = out.termination.softmax(-1)[:, 1] > stop_threshold
-    return action, stop

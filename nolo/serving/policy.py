@@ -1,4 +1,10 @@
-"""NoloPolicy: a trained VN-Bert run folder behind the evaluation policy protocol.
+"""NoloPolicy: the one policy of a trained VN-Bert run, for serving and for evaluation.
+
+`nolo eval -m x=nolo:run_dir=RUN` builds this class (nolo.evaluation.policies.make_policy) and
+drives it through the episode protocol (nolo.evaluation.policies.EpisodePolicy); a robot
+calls the same reset / act. It holds the episode (context memory, recurrent state, goal,
+pending repeats, random generator) and applies the inference rule (`select_action`); the
+network it drives is nolo.serving.network.NoloNetwork.
 
     policy = NoloPolicy("runs/nolo-cpu")
     policy.reset("scene/context.mp4", "scene/goals/o05_0.png")   # encodes the video once
@@ -8,15 +14,16 @@
 
 The context video is encoded by the self-attention layers once per distinct video ("look
 once"): a later reset with the same video (and labels) reuses the cached encoding and only
-restarts the recurrent state. Inference follows the paper's appendix A.2: the allowed set
-A^beta = {a : pi(a) / max pi > beta} (beta = 0.5); with probability epsilon (0.999) the
-allowed action with the highest Q, otherwise a uniformly random allowed one; the chosen
+restarts the recurrent state. Inference follows the paper's appendix A.2 (`select_action`):
+the allowed set A^beta = {a : pi(a) / max pi > beta} (beta = 0.5); with probability epsilon
+(0.999) the allowed action with the highest Q (`rank_by="q"`; a BC run, whose Q head never
+trained, ranks by its policy logits), otherwise a uniformly random allowed one; the chosen
 semantic action runs for its repeat count; STOP as soon as the termination head's stop
 probability exceeds `stop_threshold`. Frames of any resolution are resized to the model's.
 
 `stop_threshold=None` (the default) lets the run decide: 0.5 when it was trained on samples
 of random length (`train.horizon_min`) or its termination head sees only the goal and the view
-(`model.termination_from=view`), never (1.0) when a state head saw one sample length.
+(`experiment.termination_from=view`), never (1.0) when a state head saw one sample length.
 Then each sample reaches its goal the same number of steps after the recurrent state starts,
 and the termination head learns to count steps instead of recognising the goal (measured:
 trained with `train.horizon=5` it fires on the 5th step whatever the goal). Under the paper's
@@ -32,6 +39,14 @@ While a semantic action's repeats run, every observation still goes through one 
 (its decision unused), because training updated the state on every frame of a video; a state
 that skipped the frames in between would see a motion it never saw in training.
 `update_every_frame=False` gives the authors' behaviour (one step per decision).
+
+`use_context=False` is NOLO-C as the paper defines it: the same trained run, evaluated without
+its context video ("with other configurations unchanged"); the network attends to an empty
+context (VNBert.empty_context) and the video and its labels are not read.
+
+`state_reset_every=K` puts the recurrent state back to h_0 (the context's initial state) after
+every K recurrent steps: training unrolls the state over `train.horizon` steps only (5 in the
+`cpu` preset), an episode runs it for up to 500. None (the default) never resets it.
 """
 
 from __future__ import annotations
@@ -45,16 +60,49 @@ import numpy as np
 import torch
 
 from nolo.actions import Action, from_semantic
-from nolo.model.vn_bert import RANK_BY, default_rank_by
+from nolo.model.vn_bert import StepOutput, allowed_actions
 
 CONTEXT_CACHE_SIZE = 4
+RANK_BY = ("q", "policy")
+
+
+def default_rank_by(bc_only: bool) -> str:
+    """BC runs never trained their Q head: rank by the policy; every other run by Q."""
+    return "policy" if bc_only else "q"
+
+
+def action_scores(out: StepOutput, rank_by: str):
+    """What the allowed actions are ranked by: the Q head (BCQ, eq. 4) or the policy logits."""
+    if rank_by not in RANK_BY:
+        raise ValueError(f"rank_by must be one of {RANK_BY}, got {rank_by!r}")
+    return out.q if rank_by == "q" else out.logits
+
+
+def select_action(out: StepOutput, rng: np.random.Generator, beta: float = 0.5, epsilon: float = 0.999,
+                  stop_threshold: float = 0.5, rank_by: str = "q") -> tuple[int | None, float]:
+    """The paper's inference rule (appendix "Policy Inference") for one step (batch 1).
+
+    STOP (None) when the termination head's stop probability exceeds ``stop_threshold``;
+    otherwise, with probability ``epsilon``, the action of A^beta (eq. 4) ranked highest by
+    ``rank_by`` ("q": the Q head; "policy": the policy logits), else a uniformly random action
+    of A^beta. The draws come from ``rng``: one uniform number per decision, and one choice
+    when it explores; none on STOP. Returns (semantic class 0..8 or None, stop probability).
+    """
+    stop_probability = float(out.termination.softmax(-1)[0, 1])
+    if stop_probability > stop_threshold:
+        return None, stop_probability
+    allowed = np.flatnonzero(allowed_actions(out.logits, beta)[0].cpu().numpy())
+    if rng.random() < epsilon:
+        score = action_scores(out, rank_by)[0].cpu().numpy()
+        return int(allowed[np.argmax(score[allowed])]), stop_probability
+    return int(rng.choice(allowed)), stop_probability
 
 
 def default_stop_threshold(cfg) -> float:
     """A run's own STOP threshold: 0.5 if it learned from samples of random length or its
     termination head reads only the goal and the view, else never (1.0): with one fixed sample
     length a state termination head counts steps (module docstring)."""
-    if cfg.model.termination_from == "view" or cfg.train.horizon_min is not None:
+    if cfg.experiment.termination_from == "view" or cfg.train.horizon_min is not None:
         return 0.5
     return 1.0
 
@@ -100,22 +148,30 @@ class NoloPolicy:
 
     def __init__(self, run_dir: str | os.PathLike, device: str = "cpu", beta: float = 0.5, epsilon: float = 0.999,
                  stop_threshold: float | None = None, seed: int = 0, label_backend: str = "dis", num_threads: int | None = 1,
-                 unstick: bool = True, update_every_frame: bool = True, rank_by: str | None = None):
-        from nolo.training.inference import NavigationPolicy
+                 unstick: bool = True, update_every_frame: bool = True, rank_by: str | None = None,
+                 use_context: bool = True, state_reset_every: int | None = None):
+        from nolo.serving.network import NoloNetwork
 
         if not 0.0 <= beta < 1.0:
             raise ValueError(f"beta must be in [0, 1), got {beta}")
         if not 0.0 <= epsilon <= 1.0:
             raise ValueError(f"epsilon must be in [0, 1], got {epsilon}")
+        if not isinstance(use_context, bool):
+            raise ValueError(f"use_context must be true or false, got {use_context!r}")
+        if state_reset_every is not None and (isinstance(state_reset_every, bool) or not isinstance(state_reset_every, int)
+                                              or state_reset_every < 1):
+            raise ValueError(f"state_reset_every must be a whole number >= 1 (or None: never), got {state_reset_every!r}")
         if num_threads:
             # one thread per process: evaluation runs several workers on few cores
             torch.set_num_threads(int(num_threads))
-        self._net = NavigationPolicy(run_dir, device=device, beta=beta, epsilon=epsilon, seed=seed)
-        self.model, self.cfg, self.device = self._net.model, self._net.cfg, self._net.device
+        self.network = NoloNetwork(run_dir, device=device)
+        self.model, self.cfg, self.device = self.network.model, self.network.cfg, self.network.device
         if stop_threshold is None:
             stop_threshold = default_stop_threshold(self.cfg)
-        self._net.stop_threshold = float(stop_threshold)
         self.beta, self.epsilon, self.stop_threshold = float(beta), float(epsilon), float(stop_threshold)
+        self.use_context = use_context
+        self.state_reset_every = state_reset_every
+        self._steps = 0  # recurrent steps since the state was last h_0
         # the allowed actions are ranked by Q (BCQ); a BC run, whose Q head never trained, by its policy
         self.rank_by = default_rank_by(self.cfg.train.bc_only) if rank_by is None else rank_by
         if self.rank_by not in RANK_BY:
@@ -143,6 +199,9 @@ class NoloPolicy:
         array), optionally the context's primitive actions (N-1,) (else pseudo-labelled from the
         pixels with `label_backend`), optionally a seed for the exploration draws."""
         goal = load_image(goal_image)
+        if not self.use_context:
+            self._start(self._empty_memory(), goal, seed)
+            return
         labels_key = "" if context_actions is None else _digest(np.asarray(context_actions, dtype=np.int64))
         file_key = None
         if isinstance(context, (str, os.PathLike)) and Path(context).is_file():
@@ -165,19 +224,25 @@ class NoloPolicy:
             actions = np.asarray(context_actions, dtype=np.int64)
             if actions.shape != (len(frames) - 1,):
                 raise ValueError(f"need N-1 = {len(frames) - 1} context actions, got shape {actions.shape}")
-            self._net.reset(frames, actions)
-            memory = self._net.memory
+            memory = self.network.encode_context(frames, actions)
             self.context_encodings += 1
             self._cache[key] = memory
             while len(self._cache) > CONTEXT_CACHE_SIZE:
                 self._cache.popitem(last=False)
         else:
             self._cache.move_to_end(key)
-        self.memory, self.state = memory, memory.h0
-        from nolo.model.encoders import encode_frames, resize_frames
+        self._start(memory, goal, seed)
 
-        g = resize_frames(goal[None], self.cfg.model.image_size).to(self.device)
-        self.goal = encode_frames(self._net.goal_encoder, g)
+    def _empty_memory(self):
+        """The context memory without a video (``use_context=False``), computed once."""
+        if "empty" not in self._cache:
+            self._cache["empty"] = self.network.empty_context()
+            self.context_encodings += 1
+        return self._cache["empty"]
+
+    def _start(self, memory, goal: np.ndarray, seed: int | None) -> None:
+        self.memory, self.state, self._steps = memory, memory.h0, 0
+        self.goal = self.network.encode_goal(goal)
         self._pending = []
         self._last_obs, self._last_action = None, None
         if seed is not None:
@@ -204,29 +269,22 @@ class NoloPolicy:
         self._last_obs, self._last_action = obs, action
         return action
 
-    @torch.no_grad()
-    def _step(self, obs: np.ndarray):
+    def _step(self, obs: np.ndarray) -> StepOutput:
         """One recurrent step on an observation; updates the state, returns the model's output."""
-        emb = self.model.embed_frames(self._net._visual_inputs(obs[None]))
-        out = self.model.step(self.memory, self.state, emb, self.goal)
+        if self.state_reset_every and self._steps and self._steps % self.state_reset_every == 0:
+            self.state = self.memory.h0
+        out = self.network.step(self.memory, self.state, obs, self.goal)
         self.state = out.state
+        self._steps += 1
         return out
 
     def _decide(self, obs: np.ndarray) -> int:
-        from nolo.model.vn_bert import action_scores, allowed_actions
-
         out = self._step(obs)
-        self.last_stop_probability = float(out.termination.softmax(-1)[0, 1])
-        if self.last_stop_probability > self.stop_threshold:
-            self.last_semantic = None
-            return int(Action.STOP)
-        allowed = np.flatnonzero(allowed_actions(out.logits, self.beta)[0].cpu().numpy())
-        if self.rng.random() < self.epsilon:
-            score = action_scores(out, self.rank_by)[0].cpu().numpy()
-            k = int(allowed[np.argmax(score[allowed])])
-        else:
-            k = int(self.rng.choice(allowed))
+        k, self.last_stop_probability = select_action(out, self.rng, self.beta, self.epsilon, self.stop_threshold,
+                                                      self.rank_by)
         self.last_semantic = k
+        if k is None:
+            return int(Action.STOP)
         action, repeat = from_semantic(k)
         self._pending = [int(action)] * (repeat - 1)
         return int(action)

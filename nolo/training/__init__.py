@@ -1,10 +1,8 @@
 """Offline training of the VN-Bert policy (behaviour cloning + discrete BCQ + temporal coherence)."""
 
 from nolo.training.config import Config, TrainConfig, apply_overrides, make_config
-from nolo.training.inference import NavigationPolicy, PolicyStep
 from nolo.training.trainer import Trainer, load_policy, train
 
 __all__ = [
     "Config",
-    "NavigationPolicy",
-    "PolicyStep", "TrainConfig", "Trainer", "apply_overrides", "load_policy", "make_config", "train"]
+    "TrainConfig", "Trainer", "apply_overrides", "load_policy", "make_config", "train"]

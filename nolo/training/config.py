@@ -7,9 +7,11 @@ import typing
 from dataclasses import dataclass, field
 from typing import Any
 
+from nolo.experimental.config import LEGACY_KEYS, ExperimentConfig, split_legacy
 from nolo.model.vn_bert import VNBertConfig
 
 PRESETS = ("paper", "cpu")
+SECTIONS = ("model", "train", "experiment")
 
 
 @dataclass
@@ -25,36 +27,14 @@ class TrainConfig:
     context is encoded once (authors: one scene at a time)."""
     horizon: int = 30
     """Steps per sample: observations are the ``horizon`` frames before the goal frame (the
-    authors: 30). The ``cpu`` preset uses 5: the collector's actions do not depend on where it
-    goes, so a goal 30 steps ahead tells almost nothing about the next action and the policy
-    learns to ignore it, while a goal at most 5 steps ahead tells the turn (measured, 3 seeds
-    each: NOLO 23.0 -> 40.0 % SR on the unseen rooms, NOLO-C 28.9 -> 37.8 %, BC 20.0 -> 40.0 %;
-    docs/evaluation.md)."""
+    authors: 30; the ``cpu`` preset: 5, near goals that tell the next action). How SR depends
+    on it: docs/evaluation.md."""
     horizon_min: int | None = None
     """Shortest sample: each sample's length is drawn uniformly from [horizon_min, horizon]
     (front-padded to ``horizon`` and masked). None: every sample is ``horizon`` steps, as the
     authors train. With one fixed length the goal step is always the same step after h_0, so
     the termination head can learn to count steps instead of recognising the goal (measured:
-    after 5000 cpu-preset updates the policy ends 82 of 90 episodes with a STOP, mostly 28-37
-    steps in)."""
-    hide_observed: int | None = None
-    """Mask each sample's own observation frames, and this many frames before them, out of its
-    context (None: the authors' shared context). In a hindsight sample the observations are
-    frames of the context video, which they never are in closed loop; a policy that reads the
-    context (``model.context_cue``) otherwise learns to copy the action at an exact match.
-    Each sample then gets its own encoded context."""
-    negative_goals: float = 0.0
-    """Fraction of samples whose goal is swapped for a far frame of the same video (at least
-    ``horizon`` frames from the observation window): reward 0 and no STOP at any step, the last
-    step still ends the sample. 0: every goal is reached, as the authors train; then every
-    sample's return is gamma^(steps left) whatever the goal, and Q need not look at the goal
-    (measured: giving every hindsight sample another sample's goal leaves the actions as right
-    as before)."""
-    termination_negatives: int = 0
-    """Extra "do not stop" pairs per sample for a view termination head
-    (``model.termination_from="view"``): the sample's goal against this many context frames
-    more than ``horizon`` frames away from it. Without them the head only sees views a few steps
-    short of the goal as negatives, never the rest of the house."""
+    docs/evaluation.md)."""
     labels: str = "dis"
     """Label source read through SceneRecord.labels: a pseudo-label name ("dis", "matching", ...)
     or "ground_truth" for the oracle-action upper bound."""
@@ -152,16 +132,10 @@ class TrainConfig:
                      "eval_every", "eval_batches"):
             if getattr(self, name) < 1:
                 raise ValueError(f"train.{name} must be >= 1, got {getattr(self, name)}")
-        if self.hide_observed is not None and self.hide_observed < 0:
-            raise ValueError(f"train.hide_observed must be >= 0, got {self.hide_observed}")
         if self.horizon_min is not None and not 1 <= self.horizon_min <= self.horizon:
             raise ValueError(f"train.horizon_min must be in [1, train.horizon={self.horizon}], got {self.horizon_min}")
         if self.batch_size % self.scenes_per_batch:
             raise ValueError(f"train.batch_size ({self.batch_size}) must be a multiple of train.scenes_per_batch ({self.scenes_per_batch})")
-        if self.termination_negatives < 0:
-            raise ValueError(f"train.termination_negatives must be >= 0, got {self.termination_negatives}")
-        if not 0 <= self.negative_goals < 1:
-            raise ValueError(f"train.negative_goals must be in [0, 1), got {self.negative_goals}")
         if not 0 <= self.token_drop < 1:
             raise ValueError(f"train.token_drop must be in [0, 1), got {self.token_drop}")
         if not 0 < self.tau <= 1:
@@ -171,33 +145,50 @@ class TrainConfig:
 
 @dataclass
 class Config:
-    """A whole run: the model and the training settings."""
+    """A whole run: the model, the training settings and the experiments (all off: the paper)."""
 
     model: VNBertConfig = field(default_factory=VNBertConfig.paper)
     train: TrainConfig = field(default_factory=TrainConfig)
     preset: str = "paper"
+    experiment: ExperimentConfig = field(default_factory=ExperimentConfig)
 
     def to_dict(self) -> dict[str, Any]:
         t = dataclasses.asdict(self.train)
         t["betas"] = list(self.train.betas)
-        return {"preset": self.preset, "model": self.model.to_dict(), "train": t}
+        return {"preset": self.preset, "model": self.model.to_dict(), "train": t,
+                "experiment": dataclasses.asdict(self.experiment)}
 
     @classmethod
     def from_dict(cls, d: dict[str, Any]) -> Config:
+        d = upgrade_dict(d)
         try:
             model = _from_fields(VNBertConfig, d["model"], "model")
             train = _from_fields(TrainConfig, d["train"], "train")
         except KeyError as exc:
             raise ValueError(f"config is missing section {exc}") from None
-        cfg = cls(model=model, train=train, preset=d.get("preset", "custom"))
+        experiment = _from_fields(ExperimentConfig, d["experiment"], "experiment")
+        cfg = cls(model=model, train=train, preset=d.get("preset", "custom"), experiment=experiment)
         cfg.validate()
         return cfg
 
     def validate(self) -> None:
         self.model.validate()
         self.train.validate()
-        if self.train.termination_negatives and self.model.termination_from != "view":
-            raise ValueError("train.termination_negatives needs a view termination head (model.termination_from=view)")
+        self.experiment.validate(self.model)
+
+
+def upgrade_dict(d: dict[str, Any]) -> dict[str, Any]:
+    """A config dict with the experiment settings of older run folders (``model.context_cue``,
+    ``train.negative_goals``, ...) moved to its ``experiment`` section, every one present."""
+    d = dict(d)
+    experiment = dataclasses.asdict(ExperimentConfig())
+    for section in ("model", "train"):
+        if isinstance(d.get(section), dict):
+            d[section], moved = split_legacy(section, d[section])
+            experiment.update(moved)
+    experiment.update(d.get("experiment") or {})
+    d["experiment"] = experiment
+    return d
 
 
 def _from_fields(cls, values: dict[str, Any], section: str):
@@ -229,9 +220,11 @@ def apply_overrides(cfg: Config, overrides: str | list[str] | tuple[str, ...] | 
         key, sep, raw = item.partition("=")
         if not sep:
             raise ValueError(f"override {item!r} is not of the form section.key=value")
+        if key in LEGACY_KEYS:  # the old name of an experiment setting
+            key = f"experiment.{LEGACY_KEYS[key]}"
         section, _, name = key.partition(".")
-        if section not in ("model", "train") or not name:
-            raise ValueError(f"override {item!r}: the key must start with 'model.' or 'train.'")
+        if section not in SECTIONS or not name:
+            raise ValueError(f"override {item!r}: the key must start with 'model.', 'train.' or 'experiment.'")
         target = getattr(cfg, section)
         hints = typing.get_type_hints(type(target))
         if name not in hints or name not in {f.name for f in dataclasses.fields(target)}:
@@ -281,8 +274,9 @@ RESUMABLE_KEYS = frozenset(
 
 def config_differences(saved: dict[str, Any], given: dict[str, Any]) -> list[str]:
     """Keys whose values differ between two config dicts, ignoring RESUMABLE_KEYS."""
+    saved, given = upgrade_dict(saved), upgrade_dict(given)
     diffs = []
-    for section in ("model", "train"):
+    for section in SECTIONS:
         a, b = saved.get(section, {}), given.get(section, {})
         for k in sorted(set(a) | set(b)):
             key = f"{section}.{k}"

@@ -10,9 +10,8 @@ A sample from scene i with goal index idx (horizon <= idx < N):
     terminal      = 1 at the last step (the sample ends there; Q does not bootstrap past it)
     context       = the whole video (shortened to model.context_length tokens if selected)
 
-With train.negative_goals = p, a sample's goal is, with probability p, a far frame of the same
-video instead (at least ``horizon`` frames from the observation window): reward = done = 0 at
-every step, so Q learns which goals the steps lead to rather than only how many steps are left.
+Experiments that change the samples (negative goals, hidden observed frames) subclass or
+wrap this module in nolo.experimental.training.
 
 With train.drop_blocked (default) the video is first shortened to its moving frames: a pair the
 labeler flags as static (a blocked MoveForward) drops its second frame and its label, so every
@@ -91,41 +90,9 @@ def dedup_indices(features: Tensor, threshold: float) -> np.ndarray:
     return np.asarray(keep, dtype=np.int64)
 
 
-def context_without_observed(batch: dict[str, Tensor], horizon: int, before: int) -> Tensor:
-    """Per-sample context mask (B, L): the sample's context tokens minus the frames it observes
-    (the ``horizon`` frames before its goal) and the ``before`` frames ahead of those. The goal
-    frame and everything after it stay."""
-    group, goal = batch["group"], batch["goal_index"][:, None]
-    frame = batch["ctx_index"][group]
-    observed = (frame >= goal - horizon - before) & (frame < goal)
-    mask = batch["ctx_mask"][group] & ~observed
-    empty = ~mask.any(1)  # (a context made only of observed frames keeps them rather than none)
-    return torch.where(empty[:, None], batch["ctx_mask"][group], mask)
-
-
-def far_context_tokens(batch: dict[str, Tensor], gap: int, k: int) -> tuple[Tensor, Tensor, Tensor]:
-    """For each sample, ``k`` context tokens (drawn with replacement) of frames more than ``gap``
-    frames from its goal frame: the "not there yet" views of ``train.termination_negatives``.
-    Returns (B*k,) sample ids, (B*k,) token positions in the sample's context and (B*k,) weights
-    (0 for a sample whose context has no frame that far)."""
-    group, goal = batch["group"], batch["goal_index"][:, None]
-    frame = batch["ctx_index"][group]  # (B, L)
-    far = batch["ctx_mask"][group] & ((frame - goal).abs() > gap)
-    has = far.any(1)
-    pick = torch.where(has[:, None], far, batch["ctx_mask"][group]).float()
-    tokens = torch.multinomial(pick, k, replacement=True).reshape(-1)
-    rows = torch.arange(group.shape[0], device=group.device).repeat_interleave(k)
-    return rows, tokens, has.float().repeat_interleave(k)
-
-
-def batch_memory(model: VNBert, batch: dict[str, Tensor], ctx_e: Tensor, horizon: int, hide_observed: int | None) -> ContextMemory:
-    """The encoded context of every sample (B rows): each video encoded once and shared by its
-    samples, or with ``hide_observed`` one encoding per sample without the frames it observes."""
-    if hide_observed is None:
-        return model.encode_context(ctx_e, batch["ctx_actions"], batch["ctx_mask"]).select(batch["group"])
-    g = batch["group"]
-    mask = context_without_observed(batch, horizon, hide_observed)
-    return model.encode_context(ctx_e[g], batch["ctx_actions"][g], mask)
+def batch_memory(model: VNBert, batch: dict[str, Tensor], ctx_e: Tensor) -> ContextMemory:
+    """The encoded context of every sample (B rows): each video encoded once and shared by its samples."""
+    return model.encode_context(ctx_e, batch["ctx_actions"], batch["ctx_mask"]).select(batch["group"])
 
 
 def select_context(candidates: np.ndarray, length: int, rng: np.random.Generator | None) -> np.ndarray:
@@ -240,15 +207,10 @@ class Sampler:
     def set_state(self, state: dict) -> None:
         self.rng.bit_generator.state = state
 
-    def _far_frame(self, n: int, start: int, end: int, gap: int) -> int:
-        """A frame at least ``gap`` frames away from the window [start, end]; the farthest end of
-        the video when no frame is that far."""
-        before, after = max(0, start - gap), min(n, end + gap + 1)  # frames [0, before) and [after, n)
-        count = before + n - after
-        if count == 0:
-            return 0 if start >= n - 1 - end else n - 1
-        k = int(self.rng.integers(count))
-        return k if k < before else after + k - before
+    def goal_frame(self, sd: SceneData, goal_index: int) -> int:
+        """The frame shown as the goal of a sample whose observations end before ``goal_index``:
+        that frame itself (hindsight). A subclass may show another, never-reached one."""
+        return goal_index
 
     def sample(self, batch_size: int | None = None, augment: bool | None = None) -> dict[str, Tensor]:
         m, t = self.cfg.model, self.cfg.train
@@ -293,9 +255,7 @@ class Sampler:
                 steps = np.arange(gi - t.horizon, gi)
                 valid.append(steps >= gi - length)  # a shorter sample is front-padded
                 obs.append(vis[torch.from_numpy(steps)])
-                shown = gi
-                if t.negative_goals > 0 and self.rng.random() < t.negative_goals:
-                    shown = self._far_frame(sd.num_frames, gi - t.horizon, gi, t.horizon)
+                shown = self.goal_frame(sd, int(gi))
                 reached.append(shown == gi)
                 goal.append(sd.goal[shown])
                 actions.append(sd.semantic[steps])
@@ -304,14 +264,14 @@ class Sampler:
                 goal_index.append(gi)
         terminal = torch.zeros(B, t.horizon)
         terminal[:, -1] = 1.0
-        done = terminal * torch.tensor(reached, dtype=torch.float32)[:, None]  # a negative goal is never reached
+        done = terminal * torch.tensor(reached, dtype=torch.float32)[:, None]  # a goal shown elsewhere is never reached
         return {
             "ctx_inputs": torch.stack(ctx_inputs),
             "ctx_actions": torch.from_numpy(np.stack(ctx_actions)),
             "ctx_mask": torch.from_numpy(np.stack(ctx_mask)),
             "ctx_len": torch.tensor(ctx_len),
             "ctx_index": torch.from_numpy(np.stack(ctx_index).astype(np.int64)),  # frame of each token, -1: padding
-            "goal_index": torch.tensor(goal_index),  # the frame after each observation window (its goal unless negative)
+            "goal_index": torch.tensor(goal_index),  # the frame after each observation window (its goal, unless shown elsewhere)
             "group": torch.tensor(group),
             "scene_index": torch.from_numpy(np.asarray(scene_ids, dtype=np.int64)),  # (G,) into TrainingData.scenes
             "obs_inputs": torch.stack(obs),

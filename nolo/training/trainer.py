@@ -36,15 +36,37 @@ from nolo.training.checkpoint import (
     write_config,
 )
 from nolo.training.config import Config, make_config
-from nolo.training.data import Sampler, TrainingData, batch_memory, far_context_tokens
+from nolo.training.data import Sampler, TrainingData, batch_memory
 
-LOSS_NAMES = ("action", "termination", "termination_far", "q", "logit_reg", "temporal", "total")
+LOSS_NAMES = ("action", "termination", "q", "logit_reg", "temporal", "total")
 
 
 def build_model(cfg: Config, pretrained: bool = True) -> VNBert:
+    """VN-Bert for ``cfg`` (the experimental subclass when ``cfg.experiment`` changes the network)."""
     m = cfg.model
     encoder = build_encoder(m.visual_encoder, m.visual_weights, pretrained=pretrained) if m.visual_mode == "finetune" else None
+    if cfg.experiment.model_changes():
+        from nolo import experimental
+
+        return experimental.build_model(m, cfg.experiment, encoder)
     return VNBert(m, encoder)
+
+
+def training_hooks(cfg: Config):
+    """The experiments' hooks into ``compute_losses`` (None for the paper's method)."""
+    if not cfg.experiment.active():
+        return None
+    from nolo import experimental
+
+    return experimental.training_hooks(cfg.experiment)
+
+
+def make_sampler(data: TrainingData, cfg: Config, seed: int) -> Sampler:
+    if cfg.experiment.negative_goals > 0:
+        from nolo import experimental
+
+        return experimental.sampler_class(cfg.experiment)(data, cfg, seed)
+    return Sampler(data, cfg, seed)
 
 
 def parameter_groups(model: torch.nn.Module, weight_decay: float) -> list[dict[str, Any]]:
@@ -77,14 +99,16 @@ def augment_images(ctx: Tensor) -> Tensor:
     return torch.stack([tf(c.float() / 255.0).clamp(0, 1) for c in ctx])
 
 
-def compute_losses(model: VNBert, batch: dict[str, Tensor], cfg: Config, augment: bool) -> tuple[Tensor, dict[str, Tensor]]:
-    """Forward a batch and return (weighted total, each loss and metric as a 0-d tensor)."""
+def compute_losses(model: VNBert, batch: dict[str, Tensor], cfg: Config, augment: bool,
+                   hooks=None) -> tuple[Tensor, dict[str, Tensor]]:
+    """Forward a batch and return (weighted total, each loss and metric as a 0-d tensor).
+    ``hooks`` (``training_hooks(cfg)``): the experiments' context encoding and extra losses."""
     t = cfg.train
     ctx_in = batch["ctx_inputs"]
     if model.encoder is not None and augment:
         ctx_in = augment_images(ctx_in)
     ctx_e = model.embed_frames(ctx_in)  # (G, L, Dv) e^s of the context frames
-    memory = batch_memory(model, batch, ctx_e, t.horizon, t.hide_observed)
+    memory = batch_memory(model, batch, ctx_e) if hooks is None else hooks.context_memory(model, batch, ctx_e, t.horizon)
     obs_e = model.embed_frames(batch["obs_inputs"])  # (B, T, Dv)
     valid = batch.get("valid")  # (B, T) real steps; samples shorter than the horizon are front-padded
     out = model.unroll(memory, obs_e, batch["goal"], valid=valid)
@@ -98,11 +122,8 @@ def compute_losses(model: VNBert, batch: dict[str, Tensor], cfg: Config, augment
         weight = step_weight if weight is None else weight * step_weight
     parts["action"] = L.action_loss(logits, actions, weight)
     parts["termination"] = L.termination_loss(term, done, step_weight)
-    if t.termination_negatives:
-        # the goal against far views of the same video: eq. (2)'s L_d with d = 0 off the trajectory's end
-        rows, tokens, far_weight = far_context_tokens(batch, t.horizon, t.termination_negatives)
-        far_logits = model.termination_head(batch["goal"][rows], ctx_e[batch["group"][rows], tokens]).float()
-        parts["termination_far"] = L.termination_loss(far_logits, torch.zeros_like(far_weight), far_weight)
+    extra = {} if hooks is None else hooks.extra_losses(model, batch, ctx_e, cfg)
+    parts.update({k: v for k, (v, _) in extra.items()})
     parts["logit_reg"] = L.logit_regularisation(logits, 1.0, step_weight)
     if not t.bc_only:
         with torch.no_grad():
@@ -116,9 +137,8 @@ def compute_losses(model: VNBert, batch: dict[str, Tensor], cfg: Config, augment
         rows, pos = L.sample_frame_pairs(batch["ctx_len"], t.temporal_pairs)
         u = model.utility_head(ctx_e).float()  # (G, L)
         parts["temporal"] = L.temporal_coherence_loss(u[rows, pos[:, 1]], u[rows, pos[:, 0]])
-    weights = {"action": t.action_weight, "termination": t.termination_weight,
-               "termination_far": t.termination_weight, "logit_reg": t.logit_reg_weight,
-               "q": t.q_weight, "temporal": t.temporal_weight}
+    weights = {"action": t.action_weight, "termination": t.termination_weight, "logit_reg": t.logit_reg_weight,
+               "q": t.q_weight, "temporal": t.temporal_weight, **{k: w for k, (_, w) in extra.items()}}
     total = sum(weights[k] * v for k, v in parts.items())
     parts["total"] = total
     with torch.no_grad():
@@ -168,7 +188,9 @@ class Trainer:
         self.model = build_model(cfg).to(self.device)
         self.opt = torch.optim.AdamW(parameter_groups(self.model, t.weight_decay), lr=t.lr, betas=t.betas)
         self.data = TrainingData(cfg, dataset_root, log=self._log_line)
-        self.sampler = Sampler(self.data, cfg, seed=t.seed * 1000 + self.rank)
+        self.sampler = make_sampler(self.data, cfg, seed=t.seed * 1000 + self.rank)
+        self.hooks = training_hooks(cfg)
+        self.loss_names = LOSS_NAMES + (self.hooks.loss_names if self.hooks is not None else ())
         self.eval_data = None
         if t.eval_split is not None and self.is_main:
             eval_cfg = Config.from_dict(cfg.to_dict())
@@ -214,7 +236,7 @@ class Trainer:
             g["lr"] = self._lr(self.step)
         ctx = torch.autocast("cuda", dtype=self.amp_dtype) if self.use_amp else nullcontext()
         with ctx:
-            total, parts = compute_losses(self.model, batch, self.cfg, augment=t.context_aug)
+            total, parts = compute_losses(self.model, batch, self.cfg, augment=t.context_aug, hooks=self.hooks)
         if not torch.isfinite(total):
             raise FloatingPointError(f"non-finite loss at update {self.step}: {({k: float(v) for k, v in parts.items()})}")
         self.opt.zero_grad(set_to_none=True)
@@ -237,14 +259,14 @@ class Trainer:
         """Mean losses and accuracies on fixed held-out samples (same samples at every evaluation).
         Runs on a forked RNG so that evaluating does not change the training run's randomness."""
         t = self.cfg.train
-        sampler = Sampler(self.eval_data, self.cfg, seed=12345)
+        sampler = make_sampler(self.eval_data, self.cfg, seed=12345)
         self.model.eval()
         sums: dict[str, float] = {}
         with torch.random.fork_rng(devices=[self.device] if self.device.type == "cuda" else []):
             torch.manual_seed(12345)
             for _ in range(t.eval_batches):
                 batch = _to(sampler.sample(t.batch_size, augment=False), self.device)
-                _, parts = compute_losses(self.model, batch, self.cfg, augment=False)
+                _, parts = compute_losses(self.model, batch, self.cfg, augment=False, hooks=self.hooks)
                 for k, v in parts.items():
                     sums[k] = sums.get(k, 0.0) + float(v) / t.eval_batches
         self.model.train()
@@ -303,7 +325,7 @@ class Trainer:
                         with open(metrics_path, "a") as f:
                             f.write(json.dumps(rec) + "\n")
                         for k, v in out.items():
-                            group = "loss" if k in LOSS_NAMES else "metric"
+                            group = "loss" if k in self.loss_names else "metric"
                             writer.add_scalar(f"{group}/{k}", v, self.step)
                 if bar is not None:
                     bar.update(1)
@@ -426,4 +448,5 @@ def load_policy(run_dir: str | os.PathLike, device: str = "cpu") -> tuple[VNBert
     return model.to(device).eval(), cfg
 
 
-__all__ = ["Trainer", "build_model", "compute_losses", "load_policy", "parameter_groups", "plot_loss_curves", "train"]
+__all__ = ["Trainer", "build_model", "compute_losses", "load_policy", "make_sampler", "parameter_groups", "plot_loss_curves",
+           "train", "training_hooks"]

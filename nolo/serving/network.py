@@ -1,9 +1,13 @@
-"""A trained policy ready to act: one context video in, one semantic action per step out.
+"""A trained run's network, ready for inference: VN-Bert, its frame encoders and the context
+preparation the run was trained with. It decides nothing: the one policy is
+nolo.serving.policy.NoloPolicy, which calls the public methods below.
 
-    policy = NavigationPolicy("runs/nolo-cpu")
-    policy.reset(context_frames, context_actions)       # once per episode / scene
-    step = policy.act(observation, goal_image)           # every step
-    step.action, step.repeat, step.stop                  # execute `action` `repeat` times, or stop
+    net = NoloNetwork("runs/nolo-cpu")
+    memory = net.encode_context(frames, actions)     # once per context video
+    goal = net.encode_goal(goal_image)               # once per episode
+    state = memory.h0
+    out = net.step(memory, state, frame, goal)       # every step: out.logits, out.q, out.termination
+    state = out.state
 
 Frames are RGB uint8 (H, W, 3) at any size (resized to the model's resolution); context
 actions are primitive codes (N-1,), e.g. a label file's actions.
@@ -12,30 +16,21 @@ actions are primitive codes (N-1,), e.g. a label file's actions.
 from __future__ import annotations
 
 import os
-from dataclasses import dataclass
 
 import numpy as np
 import torch
 
-from nolo.actions import Action, from_semantic, to_semantic
+from nolo.actions import to_semantic
 from nolo.model.encoders import build_goal_encoder, encode_frames, resize_frames
-from nolo.model.vn_bert import NO_ACTION, default_rank_by, select_action
+from nolo.model.vn_bert import NO_ACTION, ContextMemory, StepOutput
 from nolo.training.data import dedup_indices, moving_frames, select_context
 from nolo.training.trainer import load_policy
 
 
-@dataclass
-class PolicyStep:
-    semantic: int  # class 0..8
-    action: Action  # primitive action to execute
-    repeat: int  # how many times
-    stop: bool  # the termination head fired: execute STOP instead
-    stop_probability: float
+class NoloNetwork:
+    """The model of a run folder with its encoders (eval mode, no gradients)."""
 
-
-class NavigationPolicy:
-    def __init__(self, run_dir: str | os.PathLike, device: str = "cpu", beta: float | None = None,
-                 epsilon: float = 0.999, stop_threshold: float = 0.5, seed: int = 0):
+    def __init__(self, run_dir: str | os.PathLike, device: str = "cpu"):
         self.model, self.cfg = load_policy(run_dir, device)
         m = self.cfg.model
         self.device = torch.device(device)
@@ -44,20 +39,26 @@ class NavigationPolicy:
         if m.visual_mode == "frozen":
             same = (m.visual_encoder, m.visual_weights) == (m.goal_encoder, m.goal_weights)
             self.feature_encoder = self.goal_encoder if same else build_goal_encoder(m.visual_encoder, m.visual_weights).to(self.device)
-        self.beta = self.cfg.train.bcq_beta if beta is None else beta
-        self.rank_by = default_rank_by(self.cfg.train.bc_only)
-        self.epsilon, self.stop_threshold = epsilon, stop_threshold
-        self.generator = torch.Generator(device=self.device).manual_seed(seed)
-        self.memory = None
-        self.state = None
 
     def _visual_inputs(self, frames: np.ndarray) -> torch.Tensor:
         x = resize_frames(frames, self.cfg.model.image_size).to(self.device)
         return encode_frames(self.feature_encoder, x) if self.feature_encoder is not None else x
 
     @torch.no_grad()
-    def reset(self, frames: np.ndarray, actions: np.ndarray) -> None:
-        """Encode a context video (N, H, W, 3) and its actions (N-1,); start a new episode."""
+    def embed_frames(self, frames: np.ndarray) -> torch.Tensor:
+        """Visual embeddings e^s (N, visual_dim) of RGB frames (N, H, W, 3)."""
+        return self.model.embed_frames(self._visual_inputs(np.asarray(frames)))
+
+    @torch.no_grad()
+    def encode_goal(self, image: np.ndarray) -> torch.Tensor:
+        """Goal features e^g (1, goal_dim) of one RGB image (H, W, 3)."""
+        g = resize_frames(np.asarray(image)[None], self.cfg.model.image_size).to(self.device)
+        return encode_frames(self.goal_encoder, g)
+
+    @torch.no_grad()
+    def encode_context(self, frames: np.ndarray, actions: np.ndarray) -> ContextMemory:
+        """The encoded context (one row) of a video (N, H, W, 3) and its primitive actions (N-1,),
+        prepared as the run was trained: blocked moves removed, frames selected."""
         frames, actions = np.asarray(frames), np.asarray(actions)
         if frames.ndim != 4 or len(actions) != len(frames) - 1:
             raise ValueError(f"need frames (N, H, W, 3) and N-1 actions, got {frames.shape} and {actions.shape}")
@@ -86,21 +87,14 @@ class NavigationPolicy:
         else:
             vis = self._visual_inputs(frames[idx])
         ctx = self.model.embed_frames(vis.unsqueeze(0))
-        self.memory = self.model.encode_context(ctx, torch.from_numpy(semantic).unsqueeze(0).to(self.device))
-        self.state = self.memory.h0
-        self._goal_key, self._goal = None, None
+        return self.model.encode_context(ctx, torch.from_numpy(semantic).unsqueeze(0).to(self.device))
 
     @torch.no_grad()
-    def act(self, observation: np.ndarray, goal_image: np.ndarray) -> PolicyStep:
-        if self.memory is None:
-            raise ValueError("call reset(context_frames, context_actions) before act()")
-        key = hash(np.asarray(goal_image).tobytes())
-        if key != self._goal_key:
-            g = resize_frames(np.asarray(goal_image)[None], self.cfg.model.image_size).to(self.device)
-            self._goal_key, self._goal = key, encode_frames(self.goal_encoder, g)
-        obs = self.model.embed_frames(self._visual_inputs(np.asarray(observation)[None]))
-        out = self.model.step(self.memory, self.state, obs, self._goal)
-        self.state = out.state
-        k, stop = select_action(out, self.beta, self.epsilon, self.stop_threshold, self.generator, self.rank_by)
-        action, repeat = from_semantic(int(k))
-        return PolicyStep(int(k), action, repeat, bool(stop), float(out.termination.softmax(-1)[0, 1]))
+    def empty_context(self) -> ContextMemory:
+        """The memory of no context video (NOLO-C as the paper evaluates it; VNBert.empty_context)."""
+        return self.model.empty_context(1)
+
+    @torch.no_grad()
+    def step(self, memory: ContextMemory, state: torch.Tensor, frame: np.ndarray, goal: torch.Tensor) -> StepOutput:
+        """One recurrent step (eq. 1) on an RGB frame (H, W, 3) from state h_t (1, H)."""
+        return self.model.step(memory, state, self.embed_frames(np.asarray(frame)[None]), goal)
