@@ -120,12 +120,12 @@ def load_video(video) -> np.ndarray:
     from nolo.validation import check_frames
 
     if isinstance(video, (str, os.PathLike)):
-        from nolo.data.video import read_video
+        from nolo.data.recordings import read_frames
 
         path = Path(video)
-        if not path.is_file():
+        if not path.exists():
             raise ValueError(f"context video not found: {path}")
-        video = read_video(path)
+        video = read_frames(path)  # a video file, a rosbag2 or a LeRobotDataset v3 (nolo/data/recordings.py)
     arr = check_frames(video)
     if len(arr) < 2:
         raise ValueError(f"a context video needs at least 2 frames, got {len(arr)}")
@@ -145,6 +145,13 @@ class NoloPolicy:
     """The trained in-context policy; see the module docstring."""
 
     name = "nolo"
+
+    @classmethod
+    def from_pretrained(cls, name_or_path: str | os.PathLike, **kwargs) -> NoloPolicy:
+        """A policy from a bundle, a run folder or a Hugging Face hub repo (nolo/training/bundle.py)."""
+        from nolo.training.bundle import from_pretrained
+
+        return from_pretrained(name_or_path, **kwargs)
 
     def __init__(self, run_dir: str | os.PathLike, device: str = "cpu", beta: float = 0.5, epsilon: float = 0.999,
                  stop_threshold: float | None = None, seed: int = 0, label_backend: str = "dis", num_threads: int | None = 1,
