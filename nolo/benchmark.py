@@ -29,14 +29,25 @@ from nolo.simulator.scenes import TEST_SPLITS
 
 # The learned methods: training overrides on top of the preset. NOLO(M) learns from keypoint-
 # matching pseudo labels, the oracle from the simulator's true actions (an upper bound).
+# "NOLO-C (retrained)" is a second model trained without the context video; the paper's NOLO-C
+# is NOLO's own runs evaluated without it (EVALUATED).
 LEARNED = {
     "NOLO": "",
-    "NOLO-C": "model.use_context=false",
+    "NOLO-C (retrained)": "model.use_context=false",
     "NOLO-T": "train.temporal=false",
     "NOLO(M)": "train.labels=matching",
     "BC": "train.bc_only=true",
     "NOLO (oracle labels)": "train.labels=ground_truth",
 }
+# Methods that train nothing: another method's runs evaluated with other policy settings.
+# NOLO-C as the paper defines it: the trained NOLO "without context videos, with other
+# configurations unchanged" (NoloPolicy(use_context=False)).
+EVALUATED = {
+    "NOLO-C": ("NOLO", {"use_context": False}),
+}
+METHODS = ("NOLO", "NOLO-C", *(m for m in LEARNED if m != "NOLO"))
+# run folders that keep their earlier name, so benchmark folders made before the rename resume
+FOLDERS = {"NOLO-C (retrained)": "nolo-c"}
 BASELINES = {
     "Random": {"kind": "random"},
     "Topological": {"kind": "topological"},
@@ -51,8 +62,9 @@ class BenchmarkConfig:
 
     families: tuple[str, ...] = ("apartments", "buildings")
     """Training families; each is evaluated on its own test splits and across domains."""
-    methods: tuple[str, ...] = tuple(LEARNED)
-    """Learned methods to train (names of LEARNED)."""
+    methods: tuple[str, ...] = METHODS
+    """Methods to train and evaluate (names of LEARNED, or of EVALUATED: these evaluate the
+    runs of the method they name, trained if needed)."""
     baselines: tuple[str, ...] = tuple(BASELINES)
     """Baselines evaluated beside them (names of BASELINES)."""
     seeds: tuple[int, ...] = (0, 1, 2)
@@ -88,9 +100,9 @@ class BenchmarkConfig:
     """Pseudo labels of the learned methods (NOLO(M) and the oracle use their own)."""
 
     def validate(self) -> None:
-        unknown = [m for m in self.methods if m not in LEARNED]
+        unknown = [m for m in self.methods if m not in METHODS]
         if unknown:
-            raise ValueError(f"unknown method(s) {', '.join(unknown)}; choose from {', '.join(LEARNED)}")
+            raise ValueError(f"unknown method(s) {', '.join(unknown)}; choose from {', '.join(METHODS)}")
         unknown = [b for b in self.baselines if b not in BASELINES]
         if unknown:
             raise ValueError(f"unknown baseline(s) {', '.join(unknown)}; choose from {', '.join(BASELINES)}")
@@ -131,7 +143,14 @@ class BenchmarkConfig:
         return spec
 
     def seeds_of(self, method: str) -> tuple[int, ...]:
+        """Training seeds of a method; an evaluated-only method has those of the runs it uses."""
+        method = EVALUATED.get(method, (method,))[0]
         return self.seeds if method == "NOLO" or self.ablation_seeds is None else self.ablation_seeds
+
+    def trained_methods(self) -> list[str]:
+        """The methods of LEARNED whose runs the chosen methods need, in LEARNED's order."""
+        need = {EVALUATED.get(m, (m,))[0] for m in self.methods}
+        return [m for m in LEARNED if m in need]
 
 
 def slug(name: str) -> str:
@@ -140,7 +159,14 @@ def slug(name: str) -> str:
 
 
 def run_dir(out: Path, family: str, method: str, seed: int) -> Path:
-    return out / "runs" / family / slug(method) / f"s{seed}"
+    return out / "runs" / family / FOLDERS.get(method, slug(method)) / f"s{seed}"
+
+
+def method_specs(out: Path, cfg: BenchmarkConfig, family: str, method: str) -> list[dict]:
+    """The evaluation specs of a learned or evaluated-only method, one per training seed."""
+    runs_of, settings = EVALUATED.get(method, (method, {}))
+    return [{"kind": "nolo", "run_dir": str(run_dir(out, family, runs_of, s)), **cfg.policy_kwargs(), **settings}
+            for s in cfg.seeds_of(method)]
 
 
 def run_benchmark(dataset_root: str | Path, out: str | Path, cfg: BenchmarkConfig | None = None, log=print,
@@ -186,7 +212,7 @@ def run_benchmark(dataset_root: str | Path, out: str | Path, cfg: BenchmarkConfi
     # 2. training runs, side by side
     jobs = []
     for family in cfg.families:
-        for method in cfg.methods:
+        for method in cfg.trained_methods():
             extra = LEARNED[method]
             labels = "" if "train.labels=" in extra else f"train.labels={cfg.labels}"
             for seed in cfg.seeds_of(method):
@@ -196,8 +222,7 @@ def run_benchmark(dataset_root: str | Path, out: str | Path, cfg: BenchmarkConfi
     train_runs(jobs, workers=cfg.train_jobs or default_train_jobs(), log=stage)
 
     def specs(family: str, method: str) -> list[dict]:
-        return [{"kind": "nolo", "run_dir": str(run_dir(out, family, method, s)), **cfg.policy_kwargs()}
-                for s in cfg.seeds_of(method)]
+        return method_specs(out, cfg, family, method)
 
     # 3. in-domain evaluation, then cross-domain
     results = {}

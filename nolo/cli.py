@@ -281,7 +281,7 @@ def benchmark(
     dataset: Path = typer.Argument(..., help="Collected dataset (all families' train and test splits)."),
     out: Path = typer.Option(Path("benchmark"), "--out", "-o", help="Folder for the runs, results and benchmark.md (resumed if it exists)."),
     family: list[str] | None = typer.Option(None, help="Training families (default: apartments and buildings)."),
-    method: list[str] | None = typer.Option(None, "--method", "-m", help="Learned methods to train (default: NOLO, NOLO-C, NOLO-T, NOLO(M), BC, oracle)."),
+    method: list[str] | None = typer.Option(None, "--method", "-m", help="Methods to train and evaluate (default: NOLO, NOLO-C (NOLO's runs without the video), NOLO-C (retrained), NOLO-T, NOLO(M), BC, oracle)."),
     baseline: list[str] | None = typer.Option(None, help="Baselines (default: Random, Topological)."),
     seeds: int = typer.Option(3, help="Training seeds per method (0..N-1)."),
     ablation_seeds: int | None = typer.Option(None, help="Seeds of the learned methods other than NOLO (default: --seeds)."),
@@ -298,12 +298,12 @@ def benchmark(
     _checked(_int("--seeds", seeds, 1, 1000), _int("--ablation-seeds", ablation_seeds, 1, 1000),
              _int("--max-episodes", max_episodes, 1), _int("--workers", workers, 0, MAX_WORKERS),
              _int("--train-jobs", train_jobs, 0, MAX_WORKERS), _out_dir(out))
-    from nolo.benchmark import BASELINES, LEARNED, BenchmarkConfig, run_benchmark
+    from nolo.benchmark import BASELINES, METHODS, BenchmarkConfig, run_benchmark
     from nolo.data.dataset import DatasetError
 
     cfg = BenchmarkConfig(
         families=tuple(family or ("apartments", "buildings")),
-        methods=tuple(method or LEARNED),
+        methods=tuple(method or METHODS),
         baselines=tuple(BASELINES if baseline is None else baseline),
         seeds=tuple(range(seeds)),
         ablation_seeds=None if ablation_seeds is None else tuple(range(ablation_seeds)),

@@ -5,7 +5,7 @@ from pathlib import Path
 
 import pytest
 
-from nolo.benchmark import BenchmarkConfig, run_benchmark, run_dir, slug
+from nolo.benchmark import METHODS, BenchmarkConfig, method_specs, run_benchmark, run_dir, slug
 from tests.helpers.tiny_runs import TINY_OVERRIDES
 
 
@@ -23,6 +23,19 @@ def two_scenes(sim, tmp_path_factory):
 
 def test_slug():
     assert slug("NOLO (oracle labels)") == "nolo-oracle-labels" and slug("NOLO(M)") == "nolo-m"
+
+
+def test_nolo_c_is_nolos_runs_without_the_video_and_the_retrained_one_says_so(tmp_path):
+    assert METHODS[:3] == ("NOLO", "NOLO-C", "NOLO-C (retrained)") and BenchmarkConfig().methods == METHODS
+    cfg = BenchmarkConfig(methods=("NOLO-C",), seeds=(0, 1), ablation_seeds=(0,))
+    cfg.validate()
+    assert cfg.trained_methods() == ["NOLO"] and cfg.seeds_of("NOLO-C") == (0, 1)  # nothing of its own to train
+    specs = method_specs(tmp_path, cfg, "apartments", "NOLO-C")
+    assert [s["run_dir"] for s in specs] == [str(run_dir(tmp_path, "apartments", "NOLO", s)) for s in (0, 1)]
+    assert all(s["use_context"] is False for s in specs)
+    retrained = method_specs(tmp_path, cfg, "apartments", "NOLO-C (retrained)")
+    assert [s["run_dir"] for s in retrained] == [str(tmp_path / "runs" / "apartments" / "nolo-c" / "s0")]  # its old folder
+    assert "use_context" not in retrained[0]
 
 
 def test_unknown_names_are_refused():
@@ -43,7 +56,7 @@ def test_unknown_names_are_refused():
 
 def test_benchmark_trains_every_seed_evaluates_and_resumes(sim, two_scenes, tmp_path):
     cfg = BenchmarkConfig(
-        families=("apartments",), methods=("NOLO", "NOLO(M)"), baselines=("Random",), seeds=(0, 1), ablation_seeds=(0,),
+        families=("apartments",), methods=("NOLO", "NOLO-C", "NOLO(M)"), baselines=("Random",), seeds=(0, 1), ablation_seeds=(0,),
         train_overrides=TINY_OVERRIDES + " train.steps=2 train.checkpoint_every=2",
         splits=("apartments/unseen_layout",), protocol="random", max_steps=8, max_episodes=1, cross_domain=False,
         workers=1, train_jobs=2, policy_args="stop_threshold=1.0",
@@ -61,8 +74,11 @@ def test_benchmark_trains_every_seed_evaluates_and_resumes(sim, two_scenes, tmp_
     records = [json.loads(line) for line in (out / "results" / "apartments" / "results.jsonl").read_text().splitlines()]
     assert {r["spec"].get("stop_threshold") for r in records if r["method"] != "Random"} == {1.0}
     assert {r.get("stop_threshold") for r in records if r["method"] != "Random"} == {1.0}  # the threshold in force
-    # NOLO x 2 seeds + NOLO(M) x 1 seed + random, 1 episode each
-    assert result["results"]["apartments"]["episodes"] == 4
+    assert {r["spec"]["run_dir"] for r in records if r["method"] == "NOLO-C"} == {
+        str(run_dir(out, "apartments", "NOLO", s)) for s in (0, 1)}  # NOLO's runs, without the video
+    assert all(r["spec"]["use_context"] is False for r in records if r["method"] == "NOLO-C")
+    # NOLO x 2 seeds + NOLO-C x 2 seeds + NOLO(M) x 1 seed + random, 1 episode each
+    assert result["results"]["apartments"]["episodes"] == 6
     assert any("3 runs, 2 at a time" in m for m in logs)
     # a second call trains and runs nothing again
     before = (out / "results" / "apartments" / "results.jsonl").read_text()
