@@ -102,7 +102,7 @@ def collect(
 
 @app.command()
 def label(
-    path: Path = typer.Argument(..., help="A dataset folder, one scene folder, or any video file."),
+    path: Path = typer.Argument(..., help="A dataset folder, one scene folder, any video file, a rosbag2 (folder, .mcap or .db3) or a LeRobotDataset v3 folder."),
     backend: str = typer.Option("dis", help="dis, farneback, raft_small, raft_large, orb, sift or matching (= orb)."),
     overwrite: bool = typer.Option(False, help="Relabel scenes that already have valid labels."),
     name: str | None = typer.Option(None, help="Label set name (default: the backend's); scenes get labels/<name>.json."),
@@ -111,6 +111,9 @@ def label(
     family: str | None = typer.Option(None, help="In a dataset folder: only the scenes of this family (apartments, buildings)."),
     split: str | None = typer.Option(None, help="In a dataset folder: only the scenes of this split (train, unseen_room, ...)."),
     accept_uncalibrated: bool = typer.Option(False, help="Write the labels of a video whose self-calibration found no turn (all MoveForward)."),
+    topic: str | None = typer.Option(None, help="A rosbag2's image topic (default: its only one)."),
+    camera: str | None = typer.Option(None, help="A LeRobotDataset's camera, e.g. observation.images.front (default: its only one)."),
+    episode: int | None = typer.Option(None, help="A LeRobotDataset's episode (default: 0)."),
 ) -> None:
     """Label pseudo actions between adjacent frames from the pixels alone (resumable).
 
@@ -132,6 +135,9 @@ def label(
         options["width"] = width
     if weights:
         options["backend_options"] = {"weights": str(weights)}
+    recording = {k: v for k, v in (("topic", topic), ("camera", camera), ("episode", episode)) if v is not None}
+    if recording:
+        options["recording"] = recording
     try:
         summary = label_path(path, backend, overwrite=overwrite, family=family, split=split,
                              require_calibration=not accept_uncalibrated, **options)
@@ -364,6 +370,27 @@ def export(
     except (ValueError, OSError) as exc:
         _fail(str(exc))
     typer.echo(f"wrote {out}: {describe(out)}")
+
+
+@app.command("export-dataset")
+def export_dataset(
+    data: Path = typer.Argument(..., help="A labelled nolo dataset folder."),
+    out: Path = typer.Argument(..., help="The LeRobotDataset v3 folder to write."),
+    labels: str = typer.Option("dis", help="The label set whose pseudo actions go in (or ground_truth)."),
+    family: str | None = typer.Option(None, help="Only the scenes of this family."),
+    split: str | None = typer.Option(None, help="Only the scenes of this split."),
+    camera: str = typer.Option("observation.images.front", help="The camera feature name."),
+    overwrite: bool = typer.Option(False, help="Replace OUT if it exists."),
+) -> None:
+    """Write the context videos and their pseudo actions as a LeRobotDataset v3 (parquet + MP4)."""
+    from nolo.data.dataset import DatasetError
+    from nolo.data.lerobot import export_lerobot
+
+    try:
+        result = export_lerobot(data, out, labels=labels, family=family, split=split, camera=camera, overwrite=overwrite)
+    except (ValueError, DatasetError, OSError) as exc:
+        _fail(str(exc))
+    typer.echo(f"wrote {result['episodes']} episodes, {result['frames']} frames to {result['out']} (LeRobotDataset v3)")
 
 
 def main() -> None:

@@ -40,6 +40,25 @@ def is_recording(path) -> bool:
     return isinstance(path, (str, os.PathLike)) and Path(path).exists() and recording_kind(path) != "video"
 
 
+def recording_labels_path(path: str | os.PathLike, name: str | None = None, *, topic: str | None = None,
+                          camera: str | None = None, episode: int | None = None) -> Path:
+    """Where `nolo label` writes a recording's labels: beside it, like a video file's
+    (walk_bag.labels.json), with the chosen topic / camera / episode in the name when one is given
+    (walk_bag.camera_image_raw.labels.json, ds.front.episode003.labels.json)."""
+    import re
+
+    from nolo.labeling.api import video_labels_path
+
+    base = video_labels_path(Path(path), name)
+    tags = [re.sub(r"[^A-Za-z0-9]+", "_", str(t)).strip("_") for t in (topic, camera) if t]
+    if episode is not None:
+        tags.append(f"episode{int(episode):03d}")
+    if not tags:
+        return base
+    stem = base.name[: -len(".labels.json")]
+    return base.with_name(f"{stem}.{'.'.join(tags)}.labels.json")
+
+
 def read_frames(path: str | os.PathLike, *, topic: str | None = None, camera: str | None = None,
                 episode: int | None = None) -> np.ndarray:
     """(N, H, W, 3) uint8 frames of a video file, a rosbag2 (``topic``: the image topic, needed only

@@ -16,7 +16,15 @@ from pathlib import Path
 import numpy as np
 
 from nolo.data.recordings import RecordingError
-from nolo.integrations.ros_messages import IMAGE, IMAGE_TYPES, MessageError, make_compressed, make_image, to_rgb, typestore
+from nolo.integrations.ros_messages import (
+    IMAGE,
+    IMAGE_TYPES,
+    MessageError,
+    make_compressed,
+    make_image,
+    to_rgb,
+    typestore,
+)
 
 
 def _bag_paths(path: Path) -> list[Path]:

@@ -353,9 +353,12 @@ def label_path(
     family: str | None = None,
     split: str | None = None,
     require_calibration: bool = True,
+    recording: dict[str, Any] | None = None,
     **kwargs: Any,
 ) -> dict[str, Any]:
-    """What `nolo label PATH --backend B` does: a dataset folder, one scene folder, or a video file.
+    """What `nolo label PATH --backend B` does: a dataset folder, one scene folder, a video file, or
+    a recording (a rosbag2 or a LeRobotDataset v3; ``recording``: its topic / camera / episode,
+    see nolo/data/recordings.py), whose labels go beside it like a video file's.
     ``family`` / ``split`` keep a dataset's scenes of that family / split only. A video whose
     self-calibration fails is not labelled (`CalibrationError`; in a dataset: that scene fails)
     unless ``require_calibration=False``.
@@ -380,13 +383,17 @@ def label_path(
     check_width(kwargs.get("width"))
     make_scorer(backend, **dict(kwargs.get("backend_options") or {}))  # an unknown backend or bad weights: now
     kwargs["require_calibration"] = require_calibration
-    if path.is_file():
-        out = video_labels_path(path, name)
+    from nolo.data.recordings import read_frames, recording_kind, recording_labels_path
+
+    is_recording = recording_kind(path) != "video" or bool(recording)  # a rosbag2 or a LeRobotDataset
+    if path.is_file() or is_recording:
+        out = recording_labels_path(path, name, **(recording or {})) if is_recording else video_labels_path(path, name)
         check_output_file(out, "labels file")
         labels = None if overwrite else _existing_video_labels(out, name)
         skipped = labels is not None
         if labels is None:
-            label_video_file(path, backend, out=out, name=name, **kwargs)
+            source = read_frames(path, **(recording or {})) if is_recording else path
+            label_video_file(source, backend, out=out, name=name, **kwargs)
             labels = read_labels(out)
         return {"kind": "video", "labels_path": str(out), "pairs": len(labels.actions), "counts": labels.info.get("counts"),
                 "skipped": skipped}
