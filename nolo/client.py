@@ -116,8 +116,8 @@ class PolicyClient:
 
     # ------------------------------------------------------------------ policy protocol
     def _image(self, image):
-        if isinstance(image, (str, os.PathLike)):
-            return encode_image(image)
+        if isinstance(image, (str, os.PathLike, bytes, bytearray)):
+            return encode_image(image)  # a file's or a camera's JPEG / PNG bytes, sent as they are
         arr = np.asarray(image)
         if self.image_format == "raw":
             return encode_array(np.ascontiguousarray(arr, dtype=np.uint8) if arr.dtype == np.uint8 else arr)

@@ -191,3 +191,18 @@ def test_token_required_off_loopback_and_checked(scene):
         c = PolicyClient(u, token="s3cret")
         c.reset(frames, frames[-1])
         assert c.act(frames[0]) in (0, 1, 2) and c.last_reply["confidence"] is None
+
+
+def test_remote_policy_as_an_eval_method_and_the_latency_probe(url, run, scene):
+    from nolo.evaluation.api import parse_methods
+    from nolo.evaluation.policies import labels_for, make_policy
+    from nolo.serving.latency import measure
+
+    _, frames = scene
+    spec = parse_methods([f"remote=import:factory=nolo.client:PolicyClient,url={url}"])["remote"][0]
+    policy = make_policy(spec)
+    assert isinstance(policy, PolicyClient) and labels_for(spec) is None
+    policy.reset(frames, frames[-1], seed=0)
+    assert policy.act(frames[0]) in (0, 1, 2, 3)
+    out = measure(str(run[1]), size=64, steps=6, sessions=2)
+    assert out["remote_ms"]["median"] > 0 and out["concurrent"]["acts"] == 6
