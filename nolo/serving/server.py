@@ -406,6 +406,14 @@ def policy_factory(target: str, **kwargs) -> tuple[Callable[[], Any], str]:
     "KIND[:key=value,...]" as `nolo eval -m` takes (random, topological, import:factory=...)."""
     from pathlib import Path
 
+    if Path(target).is_file():
+        # a bundle: its encoders are checked once and its label backend is the default
+        from nolo.serving.policy import NoloPolicy
+        from nolo.training.bundle import check_encoders, read_metadata
+
+        check_encoders(target)
+        kwargs = {"label_backend": read_metadata(target).get("label_backend", "dis"), **kwargs}
+        return (lambda: NoloPolicy(target, **kwargs)), f"nolo:{target}"
     if Path(target).exists():
         from nolo.serving.policy import NoloPolicy
 
