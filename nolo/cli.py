@@ -356,6 +356,32 @@ def serve(
         _fail(str(exc))
 
 
+@app.command("train-place")
+def train_place(
+    data: list[Path] = typer.Option(..., "--data", "-d", help="Dataset folder(s), collected and labelled (repeatable)."),
+    out: Path = typer.Option(..., "--out", "-o", help="Place model file to write (.safetensors)."),
+    steps: int = typer.Option(3000, help="Optimiser updates (>= 1)."),
+    batch_size: int = typer.Option(256, help="Frame pairs per update (>= 8)."),
+    seed: int = typer.Option(0, help="Seed of the initialisation and the pair draws."),
+    labels: str = typer.Option("dis", help="Label set that gives the pseudo-odometry."),
+    split: str = typer.Option("train", help="Scenes of this split of every dataset."),
+) -> None:
+    """Train the place model of the hierarchical navigator (NOLO-H) on context videos and pseudo labels."""
+    from nolo.data.dataset import DatasetError
+    from nolo.training.place import PlaceTrainConfig, train_place_model
+    from nolo.validation import check_int, check_name, check_output_file
+
+    try:
+        check_int("--steps", steps, 1)
+        check_int("--batch-size", batch_size, 8)
+        check_name("--labels", labels)
+        check_output_file(out, "--out")
+        cfg = PlaceTrainConfig(steps=steps, batch_size=batch_size, seed=seed, labels=labels, split=split)
+        train_place_model([str(d) for d in data], out, cfg)
+    except (ValueError, DatasetError) as exc:
+        _fail(str(exc))
+
+
 @app.command("export")
 def export(
     run: Path = typer.Argument(..., help="A training run folder."),

@@ -6,7 +6,7 @@
 For each method, episodes (random starts) are run in closed loop with the scene's own context
 video, and every observation and executed action is kept. The same observation sequence is
 then replayed to fresh copies of the method given (a) the scene's own video again, (b) the
-next scene's video, (c) no video (`reset(None, goal)`, for methods that accept it). At each
+video of the next scene of another house, (c) no video (`reset(None, goal)`, for methods that accept it). At each
 step the replayed method's action is compared with the own-video replay's. Methods with an
 `executed(action)` hook are told the action that was really executed after each step, so
 their dead-reckoning follows the recorded trajectory; others are not.
@@ -112,7 +112,8 @@ def main(argv: list[str] | None = None) -> int:
             if sim is None or sim.config != scene.simulator_config:
                 sim = make_simulator(scene.backend, scene.simulator_config)
             sim.load_scene(get_backend(scene.backend).scene(scene.scene_id))
-            other = scenes[(i + 1) % len(scenes)]
+            # the next scene of another house (another layout of one house shows the same rooms)
+            other = next(s for s in scenes[i + 1:] + scenes[:i] if s.meta.get("topology") != scene.meta.get("topology"))
             own_ctx = (scene.frames(), scene.labels(labels).actions if labels else None)
             other_ctx = (other.frames(), other.labels(labels).actions if labels else None)
             for ep in scene.episodes("random")[: args.episodes]:

@@ -19,7 +19,8 @@ similar frame), or a place model (`--place-model`, nolo.model.place_model: the f
 view the model puts fewest steps from the goal view, the navigator's best goal node).
 
 For a place model it also scores "goal not in this video": each scene's goals are scored
-against the video of the next scene of the split as well (their objects are not in it), and
+against the video of the next scene of the split in another house as well (their objects
+are not in it), and
 the navigator's rule (best score below `--absent`, NavigatorConfig.goal_absent by default)
 is scored as a detector of foreign goals: precision, recall, and how often it wrongly
 rejects a goal of the scene's own video.
@@ -132,7 +133,9 @@ def main(argv: list[str] | None = None) -> int:
     t0 = time.time()
     results: dict[str, list[np.ndarray]] = {}
     for i, scene in enumerate(scenes):
-        foreign = scenes[(i + 1) % len(scenes)] if len(scenes) > 1 else None
+        # the next scene of another house (another layout of the same house shows the same rooms)
+        others = [s for s in scenes[i + 1:] + scenes[:i] if s.meta.get("topology") != scene.meta.get("topology")]
+        foreign = others[0] if others else None
         for k, v in score_scene(scene, descriptors, places, foreign).items():
             results.setdefault(k, []).append(v)
         print(f"[{i + 1}/{len(scenes)}] {scene.scene_id} ({time.time() - t0:.0f} s)", file=sys.stderr)

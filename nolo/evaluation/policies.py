@@ -46,7 +46,7 @@ class RandomPolicy:
         return int(MOVEMENT_ACTIONS[int(self.rng.integers(len(MOVEMENT_ACTIONS)))])
 
 
-POLICY_KINDS = ("random", "nolo", "topological", "lmm", "import")
+POLICY_KINDS = ("random", "nolo", "hierarchical", "topological", "lmm", "import")
 
 
 def _import_factory(path: str):
@@ -87,6 +87,10 @@ def make_policy(spec: dict[str, Any]):
             from nolo.serving.policy import NoloPolicy
 
             return NoloPolicy(**kwargs)
+        if kind == "hierarchical":
+            from nolo.navigation import HierarchicalNavigator
+
+            return HierarchicalNavigator(**kwargs)
         if kind == "topological":
             from nolo.evaluation.baselines import TopologicalPolicy
 

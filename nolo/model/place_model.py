@@ -48,7 +48,7 @@ class PlaceModelConfig:
     """Output size of the encoder."""
     embed_dim: int = 256
     """Size of a view's embedding."""
-    hidden: int = 512
+    hidden: int = 256
     """Hidden width of the embedding and pair MLPs."""
     max_steps: int = 16
     """Distances are classified into 0 .. max_steps - 1 steps and one bin for 'max_steps or more'."""

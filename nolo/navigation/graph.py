@@ -6,9 +6,8 @@ place twice), each at its pseudo-odometry pose (nolo.navigation.odometry). Edges
     consecutive nodes                     the walk itself
     revisits (loop closures)              nodes farther apart in time than `loop_min_gap` whose
                                           odometry puts them within `link_radius` steps
-    visual loop closures (optional)       nodes the place model calls the same place, among each
-                                          node's most similar embeddings, whatever the odometry
-                                          says (it drifts on real videos)
+    visual loop closures (optional)       nodes the place model calls the same place, whatever
+                                          the odometry says (add_closures)
 
 and cost their distance in steps (at least `min_cost`). The walk was free space, so a path
 along the graph is one a robot of the same size can drive; planning is one multi-source
@@ -36,9 +35,7 @@ class GraphConfig:
     """A join of nodes fewer frames apart than this along the walk is not counted as a loop closure."""
     min_cost: float = 0.25
     """The least cost of an edge, steps (two views of one spot still cost a little to go between)."""
-    visual_neighbours: int = 8
-    """Visual loop closures: candidates per node among its most similar embeddings (0: none)."""
-    visual_threshold: float = 0.9
+    visual_threshold: float = 0.95
     """Visual loop closures: the place model's same-place probability needed."""
 
 
@@ -77,28 +74,14 @@ class ContextGraph:
         keep = np.concatenate([[0], np.flatnonzero(~static) + 1])  # a blocked move repeats its frame
         return cls(poses[keep], keep, cfg)
 
-    def add_visual_closures(self, embeddings, same_fn) -> int:
-        """Join nodes that ``same_fn(i_indices, j_indices) -> probabilities`` calls the same place,
-        among each node's `visual_neighbours` most similar ``embeddings`` (M, E), far apart in time."""
-        k = self.cfg.visual_neighbours
-        if k <= 0:
-            return 0
-        import torch
-
-        e = torch.nn.functional.normalize(torch.as_tensor(embeddings).float(), dim=-1)
-        sim = e @ e.T
-        idx = torch.arange(self.n)
-        sim[(idx[:, None] - idx[None, :]).abs() < self.cfg.loop_min_gap] = -2.0
-        top = sim.topk(min(k, self.n - 1), dim=1).indices.numpy()
-        i = np.repeat(np.arange(self.n), top.shape[1])
-        j = top.ravel()
-        keep = np.asarray(same_fn(i, j)) >= self.cfg.visual_threshold
-        pairs = np.unique(np.sort(np.stack([i[keep], j[keep]], 1), axis=1), axis=0) if keep.any() else np.zeros((0, 2), np.int64)
+    def add_closures(self, pairs: np.ndarray) -> int:
+        """Join node pairs (L, 2) seen to be the same place (visual loop closures), whatever the
+        odometry says (it drifts on real videos), at the least edge cost."""
+        pairs = np.asarray(pairs, dtype=np.int64).reshape(-1, 2)
         self.visual_closures = pairs
         if len(pairs):
             self._src = np.concatenate([self._src, pairs[:, 0]])
             self._dst = np.concatenate([self._dst, pairs[:, 1]])
-            # odometry may have drifted between the two visits: the place model says they are one place
             self._fixed = np.concatenate([self._fixed, np.full(len(pairs), self.cfg.min_cost)])
             self._rebuild()
         return len(pairs)

@@ -7,10 +7,13 @@
 
 At reset (once per context video; cached for later goals in the same video):
 
-* the video is labelled from its pixels (or its labels are given), dead-reckoned into
-  pseudo-odometry and turned into a graph of where the camera went (nolo.navigation.graph),
-  with loop closures where the walk revisits a place;
-* every frame is embedded by the place model (nolo.model.place_model);
+* the video is labelled from its pixels (or its labels are given) and dead-reckoned into
+  pseudo-odometry (nolo.navigation.odometry);
+* every frame is embedded by the place model (nolo.model.place_model), and loop closures are
+  found where the walk passes a place again the way it did before (`_visual_closures`);
+* the odometry is made to agree with the loop closures (nolo.navigation.posegraph: a wrong
+  label turns every later pose) and becomes a graph of where the camera went
+  (nolo.navigation.graph);
 * the goal image is scored against every node: P(at most `goal_steps` steps from the node's
   view to the goal view). The best nodes are the goal nodes, their score the confidence;
   below `goal_absent` the goal is "not in this video" (`goal_in_video` is False);
@@ -18,20 +21,21 @@ At reset (once per context video; cached for later goals in the same video):
 
 Each step (`act`):
 
-* localise: the view is scored against the nodes most like it and those near the current
-  estimate; each match (P(at most `localise_steps` apart)) with its predicted relative pose
-  implies a pose of the robot on the map. The robot's own moves (exact-size steps and turns;
-  a blocked move is seen as an unchanged frame) carry the estimate from step to step, and
-  matches pull it back (a belief that survives flicker); when many matches agree on a pose
-  far from the estimate for several steps, it jumps there (relocalisation when lost);
+* localise: particles on the map (nolo.navigation.localisation) move with the robot's own
+  actions and are weighted by how well the view matches the nodes near them; once they agree,
+  the robot's own moves carry the pose estimate, and it jumps back to the particles only when
+  they confidently disagree for several steps, or when the robot keeps bumping into walls
+  the map says are not there (relocalisation when lost);
 * plan: the nearest node's way to the goal, and a waypoint `lookahead` steps ahead on it;
-  turn to face the waypoint, walk;
+  turn to face the waypoint, walk; a blocked move is answered with a turn and a step;
 * near the goal: when the place model says the goal view is within `approach_steps`, its
   action head steers to the goal image itself (the local controller);
+* at a goal node that does not show the goal, face the node's view, then give the node up and
+  plan to the next one;
 * STOP when P(the goal view is at most `stop_steps` away) exceeds `stop_threshold`;
-* when the robot cannot be placed on the map, or the goal is not in the video, it explores
-  as the collector walks (forward until blocked, then turn), looking for the goal and for
-  places it knows.
+* before it is placed on the map it turns on the spot (views to localise from); when it cannot
+  be placed, or the goal is not in the video, it explores as the collector walks (forward
+  until blocked, then turn), looking for the goal and for places it knows.
 """
 
 from __future__ import annotations
@@ -47,6 +51,7 @@ import torch
 
 from nolo.actions import Action
 from nolo.navigation.graph import ContextGraph, GraphConfig
+from nolo.navigation.localisation import LocaliserConfig, ParticleLocaliser
 from nolo.navigation.odometry import wrap
 
 CACHE_SIZE = 4
@@ -66,18 +71,20 @@ class NavigatorConfig:
     """Goal nodes: every node scoring at least this share of the best score ..."""
     max_goal_nodes: int = 12
     """... at most this many of them."""
-    localise_steps: int = 2
-    """A node matches the view when it is at most this many steps away ..."""
-    localise_threshold: float = 0.5
-    """... with at least this probability."""
-    localise_support: float = 1.0
-    """Summed match probability of agreeing matches needed to place the robot on the map."""
-    candidates: int = 24
-    """Nodes scored against the view per step: the most similar embeddings (plus those near the estimate)."""
-    correction: float = 0.3
-    """How far one step's agreeing matches pull the pose estimate (0: dead-reckoning only)."""
-    relocalise_after: int = 4
-    """Steps of confident matches that contradict the estimate before it jumps to them."""
+    localiser: LocaliserConfig = field(default_factory=LocaliserConfig)
+    """How the robot is placed on the map (nolo.navigation.localisation)."""
+    correct_drift: bool = True
+    """Make the video's odometry agree with its visual loop closures (nolo.navigation.posegraph)."""
+    closure_stride: int = 2
+    """Visual loop closures are looked for from every this-many-th node."""
+    closure_sequence: float = 0.8
+    """Mean same-place probability of the walk around a visual loop closure needed to keep it."""
+    blocked_relocalise: int = 3
+    """Blocked moves while following the map before the pose estimate is dropped and found again."""
+    relocalise_after: int = 3
+    """Steps of confident particles far from the estimate before it jumps to them."""
+    relocalise_distance: float = 3.0
+    """'Far', steps."""
     lookahead: float = 2.0
     """Steps of path from the nearest node to the waypoint steered for."""
     face_degrees: float = 20.0
@@ -105,10 +112,6 @@ def _digest(*arrays: np.ndarray) -> str:
     return h.hexdigest()
 
 
-def _circular_mean(angles: np.ndarray, weights: np.ndarray) -> float:
-    return float(math.atan2(float((np.sin(angles) * weights).sum()), float((np.cos(angles) * weights).sum())))
-
-
 class HierarchicalNavigator:
     """NOLO-H; see the module docstring. ``reset`` / ``act`` as every nolo navigator."""
 
@@ -129,9 +132,11 @@ class HierarchicalNavigator:
             config = NavigatorConfig(**config)
         cfg = config or NavigatorConfig()
         for k, v in overrides.items():  # flat keys from a method spec: stop_threshold=1.0, ...
-            if k.startswith("graph."):
-                setattr(cfg.graph, k.removeprefix("graph."), v)
-            elif hasattr(cfg, k) and k != "graph":
+            section, _, name = k.partition(".")
+            if name and section in ("graph", "localiser") and hasattr(getattr(cfg, section), name):
+                sub = getattr(cfg, section)
+                setattr(sub, name, type(getattr(sub, name))(v))
+            elif hasattr(cfg, k) and k not in ("graph", "localiser"):
                 setattr(cfg, k, type(getattr(cfg, k))(v))
             else:
                 raise ValueError(f"unknown navigator option {k!r}")
@@ -210,23 +215,50 @@ class HierarchicalNavigator:
         actions = np.asarray(context_actions, dtype=np.int64)
         if actions.shape != (len(frames) - 1,):
             raise ValueError(f"need N-1 = {len(frames) - 1} context actions, got shape {actions.shape}")
-        graph = ContextGraph.from_labels(actions, context_static, self.mcfg.turn_degrees, self.cfg.graph)
-        feats = self._video_features(frames, _digest(frames))[torch.from_numpy(graph.frames)]
+        walk = ContextGraph.from_labels(actions, context_static, self.mcfg.turn_degrees, self.cfg.graph)
+        feats = self._video_features(frames, _digest(frames))[torch.from_numpy(walk.frames)]
         mean = feats.mean(0)
         with torch.no_grad():
             emb = self.model.embed(feats, mean)
-        m = {"graph": graph, "mean": mean, "emb": emb, "emb_unit": torch.nn.functional.normalize(emb, dim=-1)}
+        closures = self._visual_closures(emb)
+        poses = walk.poses
+        if self.cfg.correct_drift and len(closures):
+            from nolo.navigation.posegraph import correct_poses
+
+            steps = np.hypot(*np.diff(walk.poses[:, :2], axis=0).T)
+            poses = correct_poses(walk.poses, steps, closures, self.turn)
+        graph = ContextGraph(poses, walk.frames, self.cfg.graph)
+        graph.add_closures(closures)
+        m = {"graph": graph, "mean": mean, "emb": emb, "closures": closures, "odometry": walk.poses}
         self.map = m
-
-        def same_fn(i, j):
-            with torch.no_grad():
-                return torch.sigmoid(self.model.pair(emb[i], emb[j]).same_logit).numpy()
-
-        graph.add_visual_closures(emb, same_fn)
         self._maps[key] = m
         while len(self._maps) > CACHE_SIZE:
             self._maps.popitem(last=False)
         return m
+
+    @torch.no_grad()
+    def _visual_closures(self, emb: torch.Tensor) -> np.ndarray:
+        """Loop closures the place model sees: for every `closure_stride`-th node q, the node j
+        farther than `graph.loop_min_gap` frames away that it is most surely the same place as
+        (at least `graph.visual_threshold`), kept when the walk agrees around it: the nodes
+        next to q and to j along their walks (q+k, j+k for k = -2..2) must be the same place
+        too on average (`closure_sequence`), as they are when a walk passes a place again
+        the same way. Single-view matches alone join look-alike places."""
+        g = self.cfg.graph
+        n = len(emb)
+        out = []
+        ks = np.array([-2, -1, 1, 2])
+        for q in range(2, n - 2, max(1, self.cfg.closure_stride)):
+            p = torch.sigmoid(self.model.pair(emb[q], emb).same_logit).numpy()
+            p[max(0, q - g.loop_min_gap): q + g.loop_min_gap + 1] = 0.0
+            p[:2] = p[n - 2:] = 0.0
+            j = int(np.argmax(p))
+            if p[j] < g.visual_threshold:
+                continue
+            around = torch.sigmoid(self.model.pair(emb[torch.from_numpy(q + ks)], emb[torch.from_numpy(j + ks)]).same_logit)
+            if float(around.mean()) >= self.cfg.closure_sequence:
+                out.append((q, j))
+        return np.asarray(out, dtype=np.int64).reshape(-1, 2)
 
     @torch.no_grad()
     def _goal_embedding(self, goal_image) -> torch.Tensor:
@@ -262,9 +294,20 @@ class HierarchicalNavigator:
         self.given_up: set[int] = set()
         self._replan()
         self.pose = None  # (x, y, heading) on the map, or None: not localised
+        self.margin = 0.0
+        self.localiser = None
+        if self.map["graph"] is not None:
+            if "localiser" not in self.map:  # its look-up tables are built once per map
+                self.map["localiser"] = ParticleLocaliser(self.map["graph"].poses, self.turn, self.cfg.localiser)
+            self.localiser = self.map["localiser"]
+            self.localiser.rng = self.rng
+            self.localiser.reset()
         self.last_action = None
         self.last_small = None
-        self.contradictions = 0
+        self.disagree = 0
+        self.detour = 0
+        self.blocked_on_map = 0
+        self.last_mode = None
         self.at_goal_steps = 0
         self.explore_turns = 0
         self.explore_dir = int(Action.TURN_LEFT)
@@ -298,73 +341,33 @@ class HierarchicalNavigator:
         self.last_small = small
         return blocked
 
-    def _move_estimate(self, blocked: bool) -> None:
-        if self.pose is None or self.last_action is None:
-            return
-        x, y, h = self.pose
-        if self.last_action == Action.MOVE_FORWARD and not blocked:
-            x, y = x + math.cos(h), y + math.sin(h)
-        elif self.last_action == Action.TURN_LEFT:
-            h += self.turn
-        elif self.last_action == Action.TURN_RIGHT:
-            h -= self.turn
-        self.pose = (x, y, float(wrap(h)))
-
-    @torch.no_grad()
-    def _localise(self, e_obs: torch.Tensor) -> dict:
-        g = self.map["graph"]
-        sims = self.map["emb_unit"] @ torch.nn.functional.normalize(e_obs, dim=-1)
-        cand = set(sims.topk(min(self.cfg.candidates, g.n)).indices.tolist())
-        if self.pose is not None:
-            near = g.tree.query_ball_point(self.pose[:2], 3.0)
-            cand.update(near[: 2 * self.cfg.candidates])
-        cand = np.fromiter(cand, dtype=np.int64)
-        out = self.model.pair(e_obs, self.map["emb"][torch.from_numpy(cand)])
-        match = out.within(self.cfg.localise_steps).numpy()
-        ok = match >= self.cfg.localise_threshold
-        if not ok.any():
-            return {"n": 0}
-        nodes, w = cand[ok], match[ok]
-        fwd, left, c, s = out.pose[torch.from_numpy(ok)].numpy().T
-        dh = np.arctan2(s, c)
-        node_pose = g.poses[nodes]
-        h = wrap(node_pose[:, 2] - dh)
-        x = node_pose[:, 0] - (np.cos(h) * fwd - np.sin(h) * left)
-        y = node_pose[:, 1] - (np.sin(h) * fwd + np.cos(h) * left)
-        implied = np.stack([x, y, h], 1)
-        # the pose most matches agree on (within 1.5 steps and a turn and a half)
-        close = ((np.hypot(x[:, None] - x[None], y[:, None] - y[None]) <= 1.5)
-                 & (np.abs(wrap(h[:, None] - h[None])) <= 1.5 * self.turn))
-        support = close.astype(float) @ w
-        k = int(np.argmax(support))
-        members = close[k]
-        consensus = (float(np.average(x[members], weights=w[members])), float(np.average(y[members], weights=w[members])),
-                     _circular_mean(h[members], w[members]))
-        return {"n": int(ok.sum()), "implied": implied, "weights": w, "consensus": consensus,
-                "support": float(support[k]), "best_node": int(nodes[np.argmax(w)])}
-
-    def _update_pose(self, loc: dict) -> None:
-        cfg = self.cfg
-        if loc["n"] == 0:
-            return
+    def _dead_reckon(self, action: int, blocked: bool) -> None:
+        """Carry the pose estimate by the robot's own move (exact steps and turns)."""
         if self.pose is None:
-            if loc["support"] >= cfg.localise_support:
-                self.pose = loc["consensus"]
             return
         x, y, h = self.pose
-        imp, w = loc["implied"], loc["weights"]
-        agree = (np.hypot(imp[:, 0] - x, imp[:, 1] - y) <= 2.0) & (np.abs(wrap(imp[:, 2] - h)) <= 1.5 * self.turn)
-        if agree.any():
-            self.contradictions = 0
-            a = cfg.correction
-            mx, my = np.average(imp[agree, 0], weights=w[agree]), np.average(imp[agree, 1], weights=w[agree])
-            mh = _circular_mean(imp[agree, 2], w[agree])
-            self.pose = (x + a * (mx - x), y + a * (my - y), float(wrap(h + a * wrap(mh - h))))
-        elif loc["support"] >= cfg.localise_support:
-            self.contradictions += 1
-            if self.contradictions >= cfg.relocalise_after:
-                self.pose = loc["consensus"]
-                self.contradictions = 0
+        if action == Action.MOVE_FORWARD and not blocked:
+            x, y = x + math.cos(h), y + math.sin(h)
+        elif action == Action.TURN_LEFT:
+            h += self.turn
+        elif action == Action.TURN_RIGHT:
+            h -= self.turn
+        self.pose = (x, y, h)
+
+    def _track(self, best: tuple[float, float, float], margin: float) -> None:
+        """Place the robot when the particles agree; once placed, the own moves carry the
+        estimate, and it jumps to the particles' pose only when they confidently disagree for
+        `relocalise_after` steps in a row (relocalisation)."""
+        self.margin = margin
+        confident = self.cfg.localiser.confident
+        if self.pose is None:
+            if margin >= confident:
+                self.pose = best
+            return
+        far = math.hypot(best[0] - self.pose[0], best[1] - self.pose[1]) > self.cfg.relocalise_distance
+        self.disagree = self.disagree + 1 if (far and margin >= 2 * confident) else 0
+        if self.disagree >= self.cfg.relocalise_after:
+            self.pose, self.disagree = best, 0
 
     def _steer(self, target_xy) -> int:
         x, y, h = self.pose
@@ -391,11 +394,18 @@ class HierarchicalNavigator:
             raise ValueError("call reset(context_frames, goal_image) before act()")
         frame = np.asarray(observation)
         blocked = self._blocked(frame)
-        self._move_estimate(blocked)
         e_obs = self._embed(self._features(frame))[0]
+        if self.localiser is not None:
+            if self.last_action is not None:
+                self.localiser.move(self.last_action, blocked)
+                self._dead_reckon(self.last_action, blocked)
+            match = self.model.pair(e_obs, self.map["emb"]).within(self.cfg.localiser.match_steps).numpy()
+            self.localiser.observe(match)
+            self._track(*self.localiser.estimate())
         to_goal = self.model.pair(e_obs, self.goal_embedding)
-        step = {"blocked": blocked}
-        action, mode = self._decide(e_obs, to_goal, blocked, step)
+        step = {"blocked": blocked, "margin": round(float(self.margin), 2)}
+        action, mode = self._decide(to_goal, blocked, step)
+        self.last_mode = mode
         step.update(mode=mode, action=int(action), pose=None if self.pose is None else tuple(self.pose))
         self.trace.append(step)
         self.last_action = int(action)
@@ -406,21 +416,27 @@ class HierarchicalNavigator:
         overrode the choice): the dead-reckoning follows it."""
         self.last_action = int(action)
 
-    def _decide(self, e_obs, to_goal, blocked: bool, step: dict) -> tuple[int, str]:
+    def _decide(self, to_goal, blocked: bool, step: dict) -> tuple[int, str]:
         cfg = self.cfg
         p_stop = float(to_goal.within(cfg.stop_steps))
         step["p_stop"] = round(p_stop, 3)
         if p_stop >= cfg.stop_threshold:
             return int(Action.STOP), "stop"
-        if self.map["graph"] is not None:
-            loc = self._localise(e_obs)
-            self._update_pose(loc)
-            step["node"] = loc.get("best_node")
         if float(to_goal.within(cfg.approach_steps)) >= cfg.approach_threshold:
             if blocked:
                 return self._random_turn(), "approach"
             return int(to_goal.action_logits.argmax()), "approach"
+        if self.detour:  # after a blocked move: a turn, then a step the new way
+            self.detour -= 1
+            return int(Action.MOVE_FORWARD), "unstick"
         if blocked:
+            if self.last_mode in ("navigate", "goal_node"):
+                # the map says the way is free: the estimate is wrong more often than the map
+                self.blocked_on_map += 1
+                if self.blocked_on_map >= cfg.blocked_relocalise:
+                    self.pose, self.blocked_on_map = None, 0
+                    self.look_around = 12  # relocalise while exploring, not by turning on the spot
+            self.detour = 1
             return self._random_turn(), "unstick"
         if self.pose is None or not self.goal_in_video or self.cost is None:
             if self.pose is None and self.map["graph"] is not None and self.look_around < 12:  # turn on the spot first: views to localise from

@@ -42,7 +42,7 @@ import torch.nn.functional as F
 from torch import Tensor
 
 from nolo.model.place_model import PlaceModel, PlaceModelConfig, save_place_model
-from nolo.navigation.odometry import ARRIVED, dead_reckon, plan_steps, same_place
+from nolo.navigation.odometry import ARRIVED, dead_reckon, plan_steps, relative, same_place
 
 
 @dataclass
@@ -55,9 +55,9 @@ class PlaceTrainConfig:
     """Which label set of each scene gives the odometry (a labels/<name>.json)."""
     split: str = "train"
     """Scenes of this split of every dataset are used."""
-    steps: int = 4000
+    steps: int = 3000
     """Optimiser updates."""
-    batch_size: int = 512
+    batch_size: int = 256
     """Pairs per update."""
     lr: float = 1e-3
     """AdamW learning rate (cosine decay to 10 % over the run)."""
@@ -97,6 +97,7 @@ class VideoOdometry:
     mean: Tensor  # (D,)
     poses: np.ndarray  # (N, 3)
     revisits: list[np.ndarray]  # per frame: frames within revisit_radius steps
+    house: str  # family and topology: videos of one house (other layouts) are never 'foreign'
 
 
 def scene_features(scene, cfg: PlaceModelConfig, cache_root: str | os.PathLike, encoder=None, log=print) -> Tensor:
@@ -117,7 +118,7 @@ def load_videos(datasets: list[str | os.PathLike], cfg: PlaceTrainConfig, log=pr
     for root in datasets:
         ds = Dataset(root)
         scenes = ds.scenes(split=cfg.split)
-        missing = [s.scene_id for s in scenes if not s.has_labels(cfg.labels)]
+        missing = [s.scene_id for s in scenes if cfg.labels != "ground_truth" and not s.has_labels(cfg.labels)]
         if missing:
             raise ValueError(f"{len(missing)} {cfg.split} scenes of {root} have no {cfg.labels!r} labels "
                              f"(e.g. {missing[0]}); run `nolo label {root}` first")
@@ -132,55 +133,67 @@ def load_videos(datasets: list[str | os.PathLike], cfg: PlaceTrainConfig, log=pr
             poses = dead_reckon(labels.actions, labels.static, cfg.model.turn_degrees)
             tree = cKDTree(poses[:, :2])
             revisits = [np.asarray(r, dtype=np.int64) for r in tree.query_ball_point(poses[:, :2], cfg.revisit_radius)]
-            videos.append(VideoOdometry(scene.scene_id, feats, feats.mean(0), poses, revisits))
-    if len(videos) < 2:
-        raise ValueError(f"need at least 2 {cfg.split} videos to train a place model, found {len(videos)} in {', '.join(map(str, datasets))}")
+            house = f"{scene.family}-{scene.meta.get('topology', scene.scene_id)}"
+            videos.append(VideoOdometry(scene.scene_id, feats, feats.mean(0), poses, revisits, house))
+    if not videos:
+        raise ValueError(f"no {cfg.split} videos to train a place model in {', '.join(map(str, datasets))}")
     return videos
 
 
 class PairSampler:
-    """Draws batches of (a, b) frame pairs with their odometry targets; numpy Generator only."""
+    """Draws batches of (a, b) frame pairs with their odometry targets; its only state is a
+    numpy Generator. Every video's frames are indexed in one table, so a batch is drawn with
+    array operations."""
 
     def __init__(self, videos: list[VideoOdometry], cfg: PlaceTrainConfig, seed: int):
-        self.videos, self.cfg = videos, cfg
+        self.cfg = cfg
         self.rng = np.random.default_rng(seed)
+        lengths = np.array([len(v.poses) for v in videos])
+        self.offset = np.concatenate([[0], np.cumsum(lengths)[:-1]])
+        self.length = lengths
+        self.features = torch.cat([v.features for v in videos])
+        self.means = torch.stack([v.mean for v in videos])
+        houses = sorted({v.house for v in videos})
+        self.house = np.array([houses.index(v.house) for v in videos])
+        self.poses = np.concatenate([v.poses for v in videos])
+        counts = np.array([len(r) for v in videos for r in v.revisits])
+        self.rev_start = np.concatenate([[0], np.cumsum(counts)[:-1]])
+        self.rev_count = counts
+        self.rev_index = np.concatenate([r for v in videos for r in v.revisits])  # frame indices within their video
+
+    def _uniform(self, n: np.ndarray) -> np.ndarray:
+        return np.minimum((self.rng.random(len(n)) * n).astype(np.int64), n - 1)
 
     def sample(self, batch_size: int) -> dict[str, Tensor]:
         cfg, rng = self.cfg, self.rng
         m = cfg.model
-        kinds = rng.choice(4, size=batch_size, p=cfg.mix)
-        vids = rng.integers(len(self.videos), size=batch_size)
-        fa, fb, mean, pa, pb, foreign = [], [], [], [], [], []
-        for kind, v in zip(kinds, vids):
-            video = self.videos[v]
-            n = len(video.poses)
-            i = int(rng.integers(n))
-            other = video
-            if kind == 0:
-                j = int(np.clip(i + rng.integers(-cfg.window, cfg.window + 1), 0, n - 1))
-            elif kind == 1:
-                j = int(rng.choice(video.revisits[i]))
-            elif kind == 2:
-                j = int(rng.integers(n))
-            else:
-                w = int(rng.integers(len(self.videos) - 1))
-                other = self.videos[w + (w >= v)]
-                j = int(rng.integers(len(other.poses)))
-            fa.append(video.features[i])
-            fb.append(other.features[j])
-            mean.append(video.mean)
-            pa.append(video.poses[i])
-            pb.append(other.poses[j])
-            foreign.append(kind == 3)
-        pa, pb, foreign = np.stack(pa), np.stack(pb), np.asarray(foreign)
+        kind = rng.choice(4, size=batch_size, p=cfg.mix)
+        v = rng.integers(len(self.length), size=batch_size)
+        n = self.length[v]
+        i = self._uniform(n)
+        a = self.offset[v] + i
+        near = np.clip(i + rng.integers(-cfg.window, cfg.window + 1, size=batch_size), 0, n - 1)
+        revisit = self.rev_index[self.rev_start[a] + self._uniform(self.rev_count[a])]
+        anywhere = self._uniform(n)
+        w = rng.integers(len(self.length), size=batch_size)  # a video of another house
+        for _ in range(100 if len(set(self.house.tolist())) > 1 else 0):  # one house only: no foreign pairs
+            again = self.house[w] == self.house[v]
+            if not again.any():
+                break
+            w[again] = rng.integers(len(self.length), size=int(again.sum()))
+        kind = np.where(self.house[w] == self.house[v], 2, kind)  # (never left: 'any' instead)
+        foreign_frame = self._uniform(self.length[w])
+        b = np.select([kind == 0, kind == 1, kind == 2], [self.offset[v] + near, self.offset[v] + revisit,
+                                                           self.offset[v] + anywhere], self.offset[w] + foreign_frame)
+        foreign = kind == 3
+        pa, pb = self.poses[a], self.poses[b]
         steps, first = plan_steps(pa, pb, m.turn_degrees)
         same = same_place(pa, pb, m.turn_degrees) & ~foreign
         steps = np.where(foreign, m.max_steps, np.minimum(steps, m.max_steps))
-        from nolo.navigation.odometry import relative
-
         fwd, left, dh = relative(pa, pb)
         return {
-            "fa": torch.stack(fa), "fb": torch.stack(fb), "mean": torch.stack(mean),
+            "fa": self.features[torch.from_numpy(a)], "fb": self.features[torch.from_numpy(b)],
+            "mean": self.means[torch.from_numpy(v)],
             "steps": torch.from_numpy(steps),
             "same": torch.from_numpy(same.astype(np.float32)),
             "action": torch.from_numpy(np.where((first == ARRIVED) | (steps >= m.max_steps), -100, first)),
@@ -245,7 +258,9 @@ def train_place_model(datasets: list[str | os.PathLike], out: str | os.PathLike,
         opt.step()
         sched.step()
         for k, v in losses.items():
-            running[k] = 0.98 * running.get(k, float(v)) + 0.02 * float(v)
+            v = float(v.detach())
+            if math.isfinite(v):
+                running[k] = 0.98 * running.get(k, v) + 0.02 * v
         if step % 50 == 0:
             bar.set_postfix(steps=f"{running['loss/steps']:.3f}", within1=f"{running['metric/steps_within1']:.3f}",
                             act=f"{running['metric/action_acc']:.3f}")

@@ -1,0 +1,133 @@
+"""Where on the map is the robot? Monte Carlo localisation over the context graph.
+
+One view rarely says where the robot is: rooms of one house look alike, and the place model
+scores the right node first for few single views. Views over several steps, with the robot's
+own moves between them, do: a particle is a hypothesis of the robot's pose on the map, moved
+by every executed action exactly as the robot moved (a blocked MoveForward, seen as an
+unchanged frame, moves nothing), and weighted each step by how well the view matches the
+nodes near it.
+
+* Particles start at every node's pose, with the node's heading and one turn either side.
+* Headings live on the turn lattice (multiples of the turn angle from the video's first
+  frame), as the robot's own turns do.
+* The view's match with node n is P(at most `match_steps` steps between them) from the place
+  model; a particle's likelihood is the best match of the nodes within `radius` steps of its
+  pose, falling off with the distance (Gaussian) and halved one turn off the node's heading (a
+  look-up in a grid filled once per step), plus a floor, so that one bad view cannot kill the
+  right hypothesis.
+* Log weights are a leaky sum (`memory`): old evidence fades, so the filter can move on.
+* Each step the worst `reseed` share of particles restart at random nodes (relocalisation
+  when lost: the robot may have entered the mapped part of the house only now).
+* The estimate is the best particle; its confidence the log-weight margin over the best
+  particle farther than `radius` steps from it.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from nolo.actions import Action
+
+
+@dataclass
+class LocaliserConfig:
+    """How particles are weighted and kept."""
+
+    match_steps: int = 2
+    """A view matches a node when the place model puts them at most this many steps apart."""
+    radius: float = 1.5
+    """A particle is explained by the nodes within this many steps of it (and one turn)."""
+    floor: float = 0.05
+    """Added to every likelihood: no single view rules a hypothesis out."""
+    memory: float = 0.9
+    """Log weights decay by this factor each step before the new evidence is added."""
+    reseed: float = 0.02
+    """Share of the particles restarted at random nodes each step."""
+    confident: float = 2.0
+    """Log-weight margin over the best rival (farther than `radius`) needed to call the robot localised."""
+    cell: float = 0.5
+    """Grid cell of the likelihood look-up, steps."""
+
+
+class ParticleLocaliser:
+    def __init__(self, node_poses: np.ndarray, turn: float, cfg: LocaliserConfig | None = None,
+                 rng: np.random.Generator | None = None):
+        self.cfg = cfg or LocaliserConfig()
+        self.turn = float(turn)
+        self.bins = max(1, int(round(2 * math.pi / self.turn)))
+        self.rng = rng or np.random.default_rng(0)
+        self.node_xy = np.asarray(node_poses, float)[:, :2]
+        self.node_bin = np.mod(np.rint(np.asarray(node_poses, float)[:, 2] / self.turn).astype(np.int64), self.bins)
+        c = self.cfg.cell
+        self.lo = self.node_xy.min(0) - 2 * self.cfg.radius
+        self.shape = tuple(np.ceil((self.node_xy.max(0) + 2 * self.cfg.radius - self.lo) / c).astype(int) + 1)
+        # which grid cells and heading bins each node explains
+        r = int(math.ceil(self.cfg.radius / c))
+        dx, dy = np.meshgrid(np.arange(-r, r + 1), np.arange(-r, r + 1), indexing="ij")
+        disk = (np.hypot(dx, dy) * c <= self.cfg.radius)
+        dx, dy = dx[disk], dy[disk]
+        base = np.floor((self.node_xy - self.lo) / c).astype(np.int64)
+        cx = (base[:, None, 0] + dx[None]).ravel()
+        cy = (base[:, None, 1] + dy[None]).ravel()
+        # a Gaussian fall-off with the distance from the node's cell, and half weight one turn off
+        near = np.tile(np.exp(-0.5 * (np.hypot(dx, dy) * c / (0.5 * self.cfg.radius)) ** 2), len(self.node_xy))
+        node = np.repeat(np.arange(len(self.node_xy)), len(dx))
+        cover, cover_node, cover_weight = [], [], []
+        for off, w in ((-1, 0.5), (0, 1.0), (1, 0.5)):
+            hb = np.mod(self.node_bin[node] + off, self.bins)
+            cover.append((cx * self.shape[1] + cy) * self.bins + hb)
+            cover_node.append(node)
+            cover_weight.append(w * near)
+        self.cover, self.cover_node = np.concatenate(cover), np.concatenate(cover_node)
+        self.cover_weight = np.concatenate(cover_weight)
+        self.reset()
+
+    def reset(self) -> None:
+        n = len(self.node_xy)
+        offsets = np.repeat(np.array([-1, 0, 1]), n)
+        nodes = np.tile(np.arange(n), 3)
+        self.x, self.y = self.node_xy[nodes, 0].copy(), self.node_xy[nodes, 1].copy()
+        self.h = np.mod(self.node_bin[nodes] + offsets, self.bins)
+        self.logw = np.zeros(len(nodes))
+        self.steps = 0
+
+    def move(self, action: int, blocked: bool) -> None:
+        """Apply one executed action to every particle."""
+        if action == Action.MOVE_FORWARD and not blocked:
+            a = self.h * self.turn
+            self.x += np.cos(a)
+            self.y += np.sin(a)
+        elif action == Action.TURN_LEFT:
+            self.h = np.mod(self.h + 1, self.bins)
+        elif action == Action.TURN_RIGHT:
+            self.h = np.mod(self.h - 1, self.bins)
+
+    def observe(self, match: np.ndarray) -> None:
+        """Weigh every particle by the view's per-node match probabilities (N,)."""
+        cfg = self.cfg
+        grid = np.zeros(self.shape[0] * self.shape[1] * self.bins)
+        np.maximum.at(grid, self.cover, np.asarray(match, float)[self.cover_node] * self.cover_weight)
+        ix = np.floor((self.x - self.lo[0]) / cfg.cell).astype(np.int64)
+        iy = np.floor((self.y - self.lo[1]) / cfg.cell).astype(np.int64)
+        inside = (ix >= 0) & (ix < self.shape[0]) & (iy >= 0) & (iy < self.shape[1])
+        like = np.zeros(len(self.x))
+        like[inside] = grid[(ix[inside] * self.shape[1] + iy[inside]) * self.bins + self.h[inside]]
+        self.logw = cfg.memory * self.logw + np.log(like + cfg.floor)
+        self.steps += 1
+        k = int(cfg.reseed * len(self.x))
+        if k:
+            worst = np.argpartition(self.logw, k)[:k]
+            nodes = self.rng.integers(len(self.node_xy), size=k)
+            self.x[worst], self.y[worst] = self.node_xy[nodes, 0], self.node_xy[nodes, 1]
+            self.h[worst] = np.mod(self.node_bin[nodes] + self.rng.integers(-1, 2, size=k), self.bins)
+            self.logw[worst] = np.median(self.logw)
+
+    def estimate(self) -> tuple[tuple[float, float, float], float]:
+        """The best particle's pose (x, y, heading) and its log-weight margin over the best rival."""
+        b = int(np.argmax(self.logw))
+        far = np.hypot(self.x - self.x[b], self.y - self.y[b]) > self.cfg.radius
+        margin = float(self.logw[b] - self.logw[far].max()) if far.any() else float("inf")
+        return (float(self.x[b]), float(self.y[b]), float(self.h[b] * self.turn)), margin

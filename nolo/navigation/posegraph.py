@@ -1,0 +1,94 @@
+"""Take the drift out of a video's pseudo-odometry with its loop closures.
+
+A wrong pseudo label (a turn read as MoveForward, or the other way) turns every later pose by
+a turn: measured on the apartments unseen-room videos (97.4-100 % of labels right), the
+dead-reckoned poses end up to 18 m from the truth. Where the walk comes back to a place it
+saw before (a loop closure: two frames far apart in time that the place model calls the same
+place), the two poses must agree, and a few label errors explain the disagreement.
+
+Two steps, each a robust fit:
+
+1. Headings. Each walk edge k gets a correction c_k (radians; most are zero). A loop
+   closure (i, j) says the heading change from i to j, plus the corrections between them,
+   is a whole number of turns of 2 pi, to within a turn. The corrections are the smallest in
+   L1 (sparse, as label errors are) that meet every closure up to a slack, the slacks
+   costing more than corrections (a wrong closure is given up rather than bending the walk):
+   one linear programme (scipy.optimize.linprog, HiGHS).
+2. Positions. With the corrected headings, each walk edge moves the camera by its labelled
+   step; closures ask the two ends to meet. A sparse linear least-squares fit with Huber
+   reweighting (a closure that does not fit counts less) gives every node's position.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from scipy.optimize import linprog
+from scipy.sparse import coo_matrix, hstack, identity, vstack
+from scipy.sparse.linalg import lsqr
+
+
+def correct_headings(headings: np.ndarray, closures: np.ndarray, turn: float, slack_cost: float = 0.3) -> np.ndarray:
+    """Corrected (unwrapped) headings of the nodes of a walk, given loop closures (L, 2)."""
+    h = np.asarray(headings, float)
+    n = len(h)
+    closures = np.asarray(closures, dtype=np.int64).reshape(-1, 2)
+    if len(closures) == 0 or n < 3:
+        return h.copy()
+    i, j = np.minimum(closures[:, 0], closures[:, 1]), np.maximum(closures[:, 0], closures[:, 1])
+    diff = h[j] - h[i]
+    target = 2 * math.pi * np.round(diff / (2 * math.pi)) - diff  # what corrections between i and j must add up to
+    m, L = n - 1, len(closures)
+    # variables: c+ (m), c- (m), s+ (L), s- (L); minimise sum c / turn + slack_cost * sum s / turn
+    rows = np.repeat(np.arange(L), j - i)
+    cols = np.concatenate([np.arange(a, b) for a, b in zip(i, j)])
+    A = coo_matrix((np.ones(len(rows)), (rows, cols)), shape=(L, m)).tocsr()
+    eye = identity(L, format="csr")
+    # sum_{k in [i, j)} (c+ - c-) + s+ - s- within one turn of target
+    G = hstack([A, -A, eye, -eye]).tocsr()
+    A_ub = vstack([G, -G]).tocsr()
+    tol = 1.05 * turn  # the same place: at most one turn apart in heading
+    b_ub = np.concatenate([target + tol, -(target - tol)])
+    cost = np.concatenate([np.ones(2 * m), np.full(2 * L, slack_cost)]) / turn
+    res = linprog(cost, A_ub=A_ub, b_ub=b_ub, bounds=(0, None), method="highs")
+    if res.status != 0:
+        return h.copy()
+    c = res.x[:m] - res.x[m:2 * m]
+    return h + np.concatenate([[0.0], np.cumsum(c)])
+
+
+def correct_positions(steps: np.ndarray, headings: np.ndarray, closures: np.ndarray, closure_weight: float = 0.3,
+                      huber: float = 1.0, iterations: int = 3) -> np.ndarray:
+    """Node positions (N, 2) from each walk edge's forward distance ``steps`` (N-1,) along the
+    edge's start heading, and loop closures asking their ends to meet (robustly)."""
+    h = np.asarray(headings, float)
+    n = len(h)
+    d = np.asarray(steps, float)[:, None] * np.stack([np.cos(h[:-1]), np.sin(h[:-1])], 1)  # (N-1, 2)
+    closures = np.asarray(closures, dtype=np.int64).reshape(-1, 2)
+    pos = np.concatenate([np.zeros((1, 2)), np.cumsum(d, 0)])
+    if len(closures) == 0:
+        return pos
+    L = len(closures)
+    # rows: walk edges (N-1), closures (L), and node 0 pinned at the origin (1)
+    r = np.concatenate([np.arange(n - 1), np.arange(n - 1), n - 1 + np.arange(L), n - 1 + np.arange(L), [n - 1 + L]])
+    c = np.concatenate([np.arange(1, n), np.arange(n - 1), closures[:, 1], closures[:, 0], [0]])
+    v = np.concatenate([np.ones(n - 1), -np.ones(n - 1), np.ones(L), -np.ones(L), [1.0]])
+    w = np.ones(L)
+    for _ in range(iterations):
+        W = np.concatenate([np.ones(n - 1), np.full(L, closure_weight) * w, [1.0]])
+        A = coo_matrix((v * W[r], (r, c)), shape=(n + L, n)).tocsr()
+        for axis in range(2):
+            b = np.concatenate([d[:, axis], np.zeros(L), [0.0]]) * W
+            pos[:, axis] = lsqr(A, b, x0=pos[:, axis], atol=1e-8, btol=1e-8)[0]
+        gap = np.hypot(*(pos[closures[:, 1]] - pos[closures[:, 0]]).T)
+        w = np.where(gap <= huber, 1.0, huber / np.maximum(gap, 1e-9))
+    return pos
+
+
+def correct_poses(poses: np.ndarray, steps: np.ndarray, closures: np.ndarray, turn: float) -> np.ndarray:
+    """Dead-reckoned node poses (N, 3) made consistent with loop closures (L, 2); ``steps``
+    (N-1,) is each walk edge's forward distance."""
+    h = correct_headings(poses[:, 2], closures, turn)
+    xy = correct_positions(steps, h, closures)
+    return np.concatenate([xy, h[:, None]], 1)

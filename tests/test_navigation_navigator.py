@@ -1,0 +1,76 @@
+"""The place model and the hierarchical navigator (NOLO-H) end to end on a small two-room house."""
+
+import numpy as np
+import pytest
+
+from nolo.data.dataset import Dataset
+
+pytestmark = pytest.mark.slow
+
+
+@pytest.fixture(scope="module")
+def two_room_data(sim, two_rooms_spec, tmp_path_factory):
+    from nolo.data.collect import CollectConfig, collect_scene
+
+    root = tmp_path_factory.mktemp("navds")
+    collect_scene(sim, two_rooms_spec, root, CollectConfig(num_frames=400, rollouts=2, goal_views=2, episodes_per_goal=4))
+    return root
+
+
+@pytest.fixture(scope="module")
+def place_model(two_room_data, tmp_path_factory):
+    from nolo.model.place_model import PlaceModelConfig
+    from nolo.training.place import PlaceTrainConfig, train_place_model
+
+    path = tmp_path_factory.mktemp("place") / "place.safetensors"
+    cfg = PlaceTrainConfig(model=PlaceModelConfig(encoder="random", feature_dim=256, image_size=64, hidden=128, embed_dim=128),
+                           labels="ground_truth", steps=400, batch_size=128, seed=0, threads=2)
+    summary = train_place_model([two_room_data], path, cfg, log=lambda *_: None, progress=False)
+    return path, summary
+
+
+def test_place_model_trains_and_loads(place_model, tmp_path):
+    from nolo.model.place_model import load_place_model, place_model_info
+
+    path, summary = place_model
+    # far better than chance (17 step classes) at telling how far apart two views are
+    assert summary["metric/steps_within1"] > 0.5
+    model = load_place_model(path)
+    assert model.cfg.encoder == "random" and not model.training
+    assert place_model_info(path)["train"]["steps"] == 400
+    bad = tmp_path / "bad.safetensors"
+    bad.write_bytes(b"not a safetensors file")
+    with pytest.raises(ValueError, match="cannot read place model"):
+        load_place_model(bad)
+    with pytest.raises(ValueError, match="place model not found"):
+        load_place_model(tmp_path / "missing.safetensors")
+
+
+def test_goal_not_in_video_for_a_goal_of_another_scene(place_model, two_room_data):
+    from nolo.navigation import HierarchicalNavigator
+
+    scene = Dataset(two_room_data).scenes()[0]
+    nav = HierarchicalNavigator(place_model[0])
+    frames, labels = scene.frames(), scene.labels("ground_truth")
+    own = scene.goal_image(scene.goals[0])
+    nav.reset(frames, own, labels.actions, context_static=labels.static)
+    assert nav.goal_in_video and len(nav.goal_nodes) >= 1
+    # a uniform grey picture is nothing the video shows
+    nav.reset(frames, np.full_like(own, 127), labels.actions, context_static=labels.static)
+    assert not nav.goal_in_video or nav.goal_confidence[0] < 0.5 * nav.goal_scores.max(initial=1.0) + 0.5
+
+
+def test_navigator_reaches_a_goal_out_of_sight_of_the_start(sim, two_rooms_spec, place_model, two_room_data):
+    from nolo.evaluation.episode import RunConfig, run_episode
+    from nolo.navigation import HierarchicalNavigator
+
+    scene = Dataset(two_room_data).scenes()[0]
+    sim.load_scene(two_rooms_spec)
+    labels = scene.labels("ground_truth")
+    nav = HierarchicalNavigator(place_model[0], stop_threshold=1.0)
+    # the goal object stands in the other room: the door is the only way, nothing of it is in view
+    far = [ep for ep in scene.episodes("random") if (ep.start[0] < 4.0) != (scene.objects[scene.object_column(ep.object_id)]["x"] < 4.0)]
+    assert far, "the fixture should have episodes that start in the other room"
+    results = [run_episode(sim, nav, scene, ep, scene.frames(), labels.actions, RunConfig(max_steps=300)) for ep in far[:3]]
+    assert any(r["success"] for r in results), [(r["success"], r["steps"] if "steps" in r else r["tl"]) for r in results]
+    assert "navigate" in {t["mode"] for t in nav.trace}  # it followed the map, not only its eyes
