@@ -45,7 +45,10 @@ LEARNED = {
 EVALUATED = {
     "NOLO-C": ("NOLO", {"use_context": False}),
 }
-METHODS = ("NOLO", "NOLO-C", *(m for m in LEARNED if m != "NOLO"))
+# The hierarchical navigator: a place model (nolo train-place) per seed, trained on the train
+# split of every family in the dataset, and the context video as a map (nolo.navigation).
+NAVIGATORS = ("NOLO-H",)
+METHODS = ("NOLO", "NOLO-C", *(m for m in LEARNED if m != "NOLO"), *NAVIGATORS)
 # run folders that keep their earlier name, so benchmark folders made before the rename resume
 FOLDERS = {"NOLO-C (retrained)": "nolo-c"}
 BASELINES = {
@@ -162,8 +165,15 @@ def run_dir(out: Path, family: str, method: str, seed: int) -> Path:
     return out / "runs" / family / FOLDERS.get(method, slug(method)) / f"s{seed}"
 
 
+def place_model_path(out: Path, seed: int) -> Path:
+    return out / "runs" / "place" / f"s{seed}.safetensors"
+
+
 def method_specs(out: Path, cfg: BenchmarkConfig, family: str, method: str) -> list[dict]:
     """The evaluation specs of a learned or evaluated-only method, one per training seed."""
+    if method in NAVIGATORS:
+        return [{"kind": "hierarchical", "place_model": str(place_model_path(out, s)), "seed": s,
+                 "feature_cache": str(out / "cache" / "navigator")} for s in cfg.seeds]
     runs_of, settings = EVALUATED.get(method, (method, {}))
     return [{"kind": "nolo", "run_dir": str(run_dir(out, family, runs_of, s)), **cfg.policy_kwargs(), **settings}
             for s in cfg.seeds_of(method)]
@@ -220,6 +230,14 @@ def run_benchmark(dataset_root: str | Path, out: str | Path, cfg: BenchmarkConfi
                 jobs.append(TrainJob(f"{method} on {family}, seed {seed}", dataset_root,
                                      run_dir(out, family, method, seed), cfg.preset, overrides.split()))
     train_runs(jobs, workers=cfg.train_jobs or default_train_jobs(), log=stage)
+    if any(m in NAVIGATORS for m in cfg.methods):
+        from nolo.training.place import PlaceTrainConfig, train_place_model
+
+        for seed in cfg.seeds:
+            path = place_model_path(out, seed)
+            if not path.is_file():  # written whole or not at all: a finished model is not trained again
+                stage(f"place model, seed {seed}")
+                train_place_model([dataset_root], path, PlaceTrainConfig(labels=cfg.labels, seed=seed), log=stage)
 
     def specs(family: str, method: str) -> list[dict]:
         return method_specs(out, cfg, family, method)

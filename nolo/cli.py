@@ -258,7 +258,7 @@ def eval_(
     """Evaluate methods on a dataset's episodes: SR, SPL, TL, NE tables, charts, maps, index.html.
 
     A name given twice must name seeds of one method (the same kind and settings, another
-    run_dir or seed); a results folder that holds another spec under a name is refused."""
+    run_dir, place_model or seed); a results folder that holds another spec under a name is refused."""
     _checked(_int("--max-steps", max_steps, 1, 100_000), _int("--max-episodes", max_episodes, 1),
              _int("--workers", workers, 0, MAX_WORKERS), _out_dir(out))
     from nolo.data.dataset import DatasetError

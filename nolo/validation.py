@@ -194,7 +194,7 @@ def check_run_weights(run_dir: str | os.PathLike) -> None:
 # ----------------------------------------------------------------------------- evaluation methods
 
 # spec keys that may differ between the seeds of one method
-_SEED_KEYS = ("run_dir", "seed")
+_SEED_KEYS = ("run_dir", "place_model", "seed")
 
 
 def _method_core(spec: dict) -> dict:
@@ -208,7 +208,7 @@ def method_seeds(methods: dict[str, list[dict]]) -> set[tuple[str, int]]:
 
 def check_method_seeds(methods: dict[str, list[dict]]) -> None:
     """A name given several times names seeds of one method: the same kind and settings, only
-    run_dir or seed differ, and no seed or run folder twice."""
+    run_dir (or place_model) or seed differ, and no seed or run folder twice."""
     for name, specs in methods.items():
         cores = [_method_core(s) for s in specs]
         for core in cores[1:]:

@@ -38,6 +38,19 @@ def test_nolo_c_is_nolos_runs_without_the_video_and_the_retrained_one_says_so(tm
     assert "use_context" not in retrained[0]
 
 
+def test_nolo_h_is_one_place_model_per_seed(tmp_path):
+    from nolo.benchmark import NAVIGATORS, place_model_path
+
+    assert "NOLO-H" in NAVIGATORS and "NOLO-H" in METHODS
+    cfg = BenchmarkConfig(methods=("NOLO-H",), seeds=(0, 2))
+    cfg.validate()
+    specs = method_specs(tmp_path, cfg, "apartments", "NOLO-H")
+    assert [s["kind"] for s in specs] == ["hierarchical", "hierarchical"]
+    assert [s["place_model"] for s in specs] == [str(place_model_path(tmp_path, 0)), str(place_model_path(tmp_path, 2))]
+    assert [s["seed"] for s in specs] == [0, 2]
+    assert cfg.trained_methods() == []  # no VN-Bert run is trained for it
+
+
 def test_unknown_names_are_refused():
     with pytest.raises(ValueError, match="unknown method"):
         BenchmarkConfig(methods=("NOLO-X",)).validate()

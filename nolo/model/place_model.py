@@ -9,8 +9,6 @@ differs from the house's mean), embedded, and a pair (a, b) of embeddings gives:
                 and a last bin "max_steps or more" (far, or not the same house)
     same_place  the two views are the same place: within 2 steps and one turn of each other
     action      the first action of the way from a to b (MoveForward / TurnLeft / TurnRight)
-    pose        view b seen from view a: forward and left offsets (steps), heading change
-                (cos, sin); trained on near pairs only
 
 Every target comes from pseudo-odometry (nolo.navigation.odometry): the moves the pseudo
 labels of the training videos say the camera made, never a simulator pose. Training is in
@@ -69,7 +67,6 @@ class PairOutput:
     steps_logits: Tensor  # (..., max_steps + 1)
     same_logit: Tensor  # (...,)
     action_logits: Tensor  # (..., 3)
-    pose: Tensor  # (..., 4): forward, left (steps), cos, sin of the heading change
 
     def step_probs(self) -> Tensor:
         return self.steps_logits.softmax(-1)
@@ -100,7 +97,6 @@ class PlaceModel(nn.Module):
         self.steps_head = nn.Linear(cfg.hidden, cfg.max_steps + 1)
         self.same_head = nn.Linear(cfg.hidden, 1)
         self.action_head = nn.Linear(cfg.hidden, 3)
-        self.pose_head = nn.Linear(cfg.hidden, 4)
         # the mean feature of the training videos: centres views when there is no video to centre on
         self.register_buffer("global_mean", torch.zeros(cfg.feature_dim))
 
@@ -112,7 +108,7 @@ class PlaceModel(nn.Module):
         """Pairs of embeddings (broadcasting): view a (where the robot is) to view b (a target)."""
         ea, eb = torch.broadcast_tensors(ea, eb)
         h = self.pair_net(torch.cat([ea, eb, ea * eb, (ea - eb).abs()], -1))
-        return PairOutput(self.steps_head(h), self.same_head(h).squeeze(-1), self.action_head(h), self.pose_head(h))
+        return PairOutput(self.steps_head(h), self.same_head(h).squeeze(-1), self.action_head(h))
 
     def forward(self, fa: Tensor, fb: Tensor, mean: Tensor) -> PairOutput:
         return self.pair(self.embed(fa, mean), self.embed(fb, mean))

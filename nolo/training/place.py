@@ -7,14 +7,14 @@ or `nolo train-place -d data/apartments -d data/buildings -o runs/place.safetens
 
 A sample is a pair of frames (a, b) of one training video, with targets from the video's
 pseudo-odometry (nolo.navigation.odometry.dead_reckon of its labels): the steps from a's pose
-to b's (cut at max_steps: "far"), the first action of that way, whether they are the same
-place, and b's pose seen from a. Pairs are drawn three ways, so that near, revisited and far
+to b's (cut at max_steps: "far"), the first action of that way, and whether they are the
+same place. Pairs are drawn three ways, so that near, revisited and far
 pairs are all common:
 
     near       b within `window` frames of a along the walk
-    revisit    b anywhere in the video whose odometry puts it within `revisit_radius` steps
+    revisit    b within `max_gap` frames whose odometry puts it within `revisit_radius` steps
                of a: the loop closures a graph of the walk needs, found from the moves alone
-    any        b anywhere in the video (mostly far)
+    any        b anywhere within `max_gap` frames (mostly far)
 
 plus `foreign` pairs with b from another scene (always far, never the same place). Losses,
 summed with weight 1 (logged under these names):
@@ -22,7 +22,6 @@ summed with weight 1 (logged under these names):
     loss/steps   cross-entropy of the step-distance classes
     loss/same    binary cross-entropy of same_place
     loss/action  cross-entropy of the first action, on pairs 1 .. max_steps - 1 steps apart
-    loss/pose    smooth L1 of (forward, left, cos, sin), on pairs at most `pose_steps` apart
 
 Features come from the dataset's feature cache (the one `nolo train` uses), so a dataset's
 videos are encoded once for every run. Training on the cached features takes minutes on 2 cores.
@@ -42,7 +41,7 @@ import torch.nn.functional as F
 from torch import Tensor
 
 from nolo.model.place_model import PlaceModel, PlaceModelConfig, save_place_model
-from nolo.navigation.odometry import ARRIVED, dead_reckon, plan_steps, relative, same_place
+from nolo.navigation.odometry import ARRIVED, dead_reckon, plan_steps, same_place
 
 
 @dataclass
@@ -67,10 +66,11 @@ class PlaceTrainConfig:
     """'near' pairs are at most this many frames apart along the walk."""
     revisit_radius: float = 3.0
     """'revisit' pairs are at most this many steps apart by odometry."""
+    max_gap: int = 200
+    """'revisit' and 'any' pairs are at most this many frames apart: a wrong label turns every
+    later pose, so the odometry of frames far apart in time is less sure."""
     mix: tuple[float, float, float, float] = (0.4, 0.25, 0.25, 0.1)
     """Shares of near, revisit, any and foreign pairs."""
-    pose_steps: int = 8
-    """The pose loss is on pairs at most this many steps apart."""
     seed: int = 0
     """Seeds the model's initialisation and the pair draws."""
     threads: int | None = None
@@ -132,7 +132,8 @@ def load_videos(datasets: list[str | os.PathLike], cfg: PlaceTrainConfig, log=pr
             labels = scene.labels(cfg.labels)
             poses = dead_reckon(labels.actions, labels.static, cfg.model.turn_degrees)
             tree = cKDTree(poses[:, :2])
-            revisits = [np.asarray(r, dtype=np.int64) for r in tree.query_ball_point(poses[:, :2], cfg.revisit_radius)]
+            revisits = [np.asarray([j for j in r if abs(j - i) <= cfg.max_gap], dtype=np.int64)
+                        for i, r in enumerate(tree.query_ball_point(poses[:, :2], cfg.revisit_radius))]
             house = f"{scene.family}-{scene.meta.get('topology', scene.scene_id)}"
             videos.append(VideoOdometry(scene.scene_id, feats, feats.mean(0), poses, revisits, house))
     if not videos:
@@ -174,7 +175,8 @@ class PairSampler:
         a = self.offset[v] + i
         near = np.clip(i + rng.integers(-cfg.window, cfg.window + 1, size=batch_size), 0, n - 1)
         revisit = self.rev_index[self.rev_start[a] + self._uniform(self.rev_count[a])]
-        anywhere = self._uniform(n)
+        lo = np.maximum(i - cfg.max_gap, 0)
+        anywhere = lo + self._uniform(np.minimum(i + cfg.max_gap, n - 1) - lo + 1)
         w = rng.integers(len(self.length), size=batch_size)  # a video of another house
         for _ in range(100 if len(set(self.house.tolist())) > 1 else 0):  # one house only: no foreign pairs
             again = self.house[w] == self.house[v]
@@ -190,15 +192,12 @@ class PairSampler:
         steps, first = plan_steps(pa, pb, m.turn_degrees)
         same = same_place(pa, pb, m.turn_degrees) & ~foreign
         steps = np.where(foreign, m.max_steps, np.minimum(steps, m.max_steps))
-        fwd, left, dh = relative(pa, pb)
         return {
             "fa": self.features[torch.from_numpy(a)], "fb": self.features[torch.from_numpy(b)],
             "mean": self.means[torch.from_numpy(v)],
             "steps": torch.from_numpy(steps),
             "same": torch.from_numpy(same.astype(np.float32)),
             "action": torch.from_numpy(np.where((first == ARRIVED) | (steps >= m.max_steps), -100, first)),
-            "pose": torch.from_numpy(np.stack([fwd, left, np.cos(dh), np.sin(dh)], -1).astype(np.float32)),
-            "pose_mask": torch.from_numpy(~foreign & (steps <= cfg.pose_steps)),
         }
 
 
@@ -210,8 +209,6 @@ def place_losses(model: PlaceModel, batch: dict[str, Tensor]) -> dict[str, Tenso
         "loss/action": F.cross_entropy(out.action_logits, batch["action"], ignore_index=-100)
         if (batch["action"] >= 0).any() else out.action_logits.sum() * 0.0,
     }
-    mask = batch["pose_mask"]
-    losses["loss/pose"] = (F.smooth_l1_loss(out.pose[mask], batch["pose"][mask]) if mask.any() else out.pose.sum() * 0.0)
     with torch.no_grad():
         losses["metric/steps_within1"] = ((out.steps_logits.argmax(-1) - batch["steps"]).abs() <= 1).float().mean()
         valid = batch["action"] >= 0
