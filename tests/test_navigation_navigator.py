@@ -74,3 +74,24 @@ def test_navigator_reaches_a_goal_out_of_sight_of_the_start(sim, two_rooms_spec,
     results = [run_episode(sim, nav, scene, ep, scene.frames(), labels.actions, RunConfig(max_steps=300)) for ep in far[:3]]
     assert any(r["success"] for r in results), [(r["success"], r["steps"] if "steps" in r else r["tl"]) for r in results]
     assert "navigate" in {t["mode"] for t in nav.trace}  # it followed the map, not only its eyes
+
+
+def test_a_nolo_run_as_the_local_policy(sim, two_rooms_spec, place_model, two_room_data, tmp_path):
+    from nolo.evaluation.episode import RunConfig, run_episode
+    from nolo.navigation import HierarchicalNavigator
+    from nolo.training import train
+    from tests.helpers.tiny_runs import TINY_OVERRIDES
+
+    run = tmp_path / "nolo"
+    train("cpu", two_room_data, run, TINY_OVERRIDES + " train.labels=ground_truth train.steps=2 train.family=apartments")
+    scene = Dataset(two_room_data).scenes()[0]
+    sim.load_scene(two_rooms_spec)
+    labels = scene.labels("ground_truth")
+    nav = HierarchicalNavigator(place_model[0], local_policy=run, stop_threshold=1.0)
+    ep = scene.episodes("random")[0]
+    rec = run_episode(sim, nav, scene, ep, scene.frames(), labels.actions, RunConfig(max_steps=40))
+    assert rec["tl"] >= 1 and len(nav.trace) == rec["tl"]
+    # the local policy saw every frame and proposed an action each step
+    assert nav.local_action in (0, 1, 2)
+    nav.reset(None, scene.goal_image(scene.goals[0]))  # no video: it runs without context
+    assert nav.local.use_context is False and not nav.goal_in_video

@@ -120,10 +120,13 @@ class HierarchicalNavigator:
 
     def __init__(self, place_model: str | os.PathLike, config: NavigatorConfig | dict | None = None, seed: int = 0,
                  label_backend: str = "dis", num_threads: int | None = 1, feature_cache: str | os.PathLike | None = None,
-                 **overrides):
+                 local_policy: str | os.PathLike | None = None, **overrides):
         """``place_model``: a file written by `nolo train-place`. ``feature_cache``: a folder where
         the encoder features of context videos are kept by content hash, so evaluation workers
-        and later runs encode each video once. Other keyword arguments set NavigatorConfig
+        and later runs encode each video once. ``local_policy``: a trained NOLO run (or bundle)
+        that steers instead of the place model's action head near the goal, and instead of the
+        collector's walk where the map cannot help (not placed on it, goal not in the video);
+        it sees every frame, as it was trained to. Other keyword arguments set NavigatorConfig
         fields (``stop_threshold=1.0``, ``graph.link_radius=1.0``)."""
         from nolo.model.encoders import build_goal_encoder
         from nolo.model.place_model import load_place_model
@@ -152,6 +155,11 @@ class HierarchicalNavigator:
         self.label_backend = label_backend
         self.rng = np.random.default_rng(self.seed)
         self._maps: OrderedDict[str, dict] = OrderedDict()
+        self.local = None
+        if local_policy is not None:
+            from nolo.serving.policy import NoloPolicy
+
+            self.local = NoloPolicy(local_policy, stop_threshold=1.0, seed=self.seed, num_threads=num_threads)
         self.map = None
 
     # ------------------------------------------------------------------ features
@@ -280,6 +288,8 @@ class HierarchicalNavigator:
 
     def reset(self, context_frames, goal_image, context_actions=None, seed: int | None = None,
               context_static=None) -> None:
+        from nolo.serving.policy import load_image
+
         """Prepare the map of ``context_frames`` (a video path or (N, H, W, 3) frames; None: no
         video, the navigator only explores and approaches what it sees) and locate the goal."""
         if context_frames is None:
@@ -292,6 +302,11 @@ class HierarchicalNavigator:
         self.goal_in_video = bool(self.goal_confidence[0] >= self.cfg.goal_absent)
         self.rng = np.random.default_rng(self.seed if seed is None else [self.seed, int(seed)])
         self.given_up: set[int] = set()
+        if self.local is not None:  # without a video it runs as the paper's NOLO-C: no context
+            self.local.use_context = context_frames is not None
+            goal = load_image(goal_image)
+            self.local.reset(context_frames if context_frames is not None else np.stack([goal, goal]), goal,
+                             context_actions=context_actions, seed=seed)
         self._replan()
         self.pose = None  # (x, y, heading) on the map, or None: not localised
         self.margin = 0.0
@@ -377,7 +392,9 @@ class HierarchicalNavigator:
         return int(Action.MOVE_FORWARD)
 
     def _explore(self, blocked: bool) -> int:
-        """The collector's walk: forward until blocked, then 1-3 turns one way."""
+        """The local policy's action, or the collector's walk: forward until blocked, then 1-3 turns one way."""
+        if self.local_action is not None:
+            return self.local_action
         if self.explore_turns > 0:
             self.explore_turns -= 1
             return self.explore_dir
@@ -403,6 +420,7 @@ class HierarchicalNavigator:
             self.localiser.observe(match)
             self._track(*self.localiser.estimate())
         to_goal = self.model.pair(e_obs, self.goal_embedding)
+        self.local_action = None if self.local is None else int(self.local.act(frame))
         step = {"blocked": blocked, "margin": round(float(self.margin), 2)}
         action, mode = self._decide(to_goal, blocked, step)
         self.last_mode = mode
@@ -423,6 +441,8 @@ class HierarchicalNavigator:
         if p_stop >= cfg.stop_threshold:
             return int(Action.STOP), "stop"
         if float(to_goal.within(cfg.approach_steps)) >= cfg.approach_threshold:
+            if self.local_action is not None:
+                return self.local_action, "approach"
             if blocked:
                 return self._random_turn(), "approach"
             return int(to_goal.action_logits.argmax()), "approach"

@@ -1,0 +1,136 @@
+"""Where does NOLO-H lose its episodes? Localisation, goal nodes and STOP against the truth.
+
+    .venv/bin/python benchmarks/probes/navigator_diagnostics.py PLACE_MODEL DATASET [--family apartments]
+        [--split unseen_room] [--protocol random] [--episodes 1] [--max-steps 500] [--stop-threshold 0.7]
+
+Runs episodes in closed loop (`--success visible`: the paper's rule, an episode ends when the
+goal is visible within 1 m or at STOP; `stop`: only at STOP, for the STOP scores) and scores each step with the simulator's truth; nothing here feeds back into
+the navigator. The map's frame is placed on the floor plan with the simulator's pose of the
+context video's first frame, and the truth of the map nodes themselves is the video's
+recorded poses, so a drifted map counts against localisation as it should.
+
+    placed            share of steps with a pose estimate at all
+    localised         share of steps whose estimate is within 1 m and 45 deg of the truth
+    map error         mean distance of the map's nodes (corrected odometry) from their true poses
+    goal node right   the best goal node is in the goal's success region (goal localisation)
+    STOP precision    share of the navigator's STOPs taken inside the success region
+    STOP recall       share of episodes that entered the success region in which it STOPped there
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+
+def _map_frame(origin):
+    """World pose (x, z, heading) -> the map's frame: steps from the context video's first frame."""
+    x0, z0, h0 = (float(v) for v in origin)
+    c0, s0 = math.cos(h0), math.sin(h0)
+
+    def to_map(x, z, h):
+        dx, dzn = x - x0, -(z - z0)
+        return (c0 * dx + s0 * dzn) / 0.25, (-s0 * dx + c0 * dzn) / 0.25, h - h0
+
+    return to_map
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("place_model")
+    ap.add_argument("dataset")
+    ap.add_argument("--family", default="apartments")
+    ap.add_argument("--split", default="unseen_room")
+    ap.add_argument("--protocol", default="random", choices=["random", "trajectory"])
+    ap.add_argument("--episodes", type=int, default=1, help="episodes per scene")
+    ap.add_argument("--max-steps", type=int, default=500)
+    ap.add_argument("--stop-threshold", type=float, default=0.7)
+    ap.add_argument("--success", default="visible", choices=["visible", "stop"],
+                    help="visible: an episode ends in the success region (the paper); stop: only at STOP (Habitat)")
+    ap.add_argument("--max-scenes", type=int, default=None)
+    args = ap.parse_args(argv)
+    if not Path(args.place_model).is_file():
+        ap.error(f"place model not found: {args.place_model}")
+    if args.episodes < 1 or args.max_steps < 1:
+        ap.error("--episodes and --max-steps must be >= 1")
+    import imageio.v3 as iio
+
+    from nolo.data.dataset import Dataset
+    from nolo.navigation import HierarchicalNavigator
+    from nolo.simulator.backends import get_backend, make_simulator
+    from nolo.simulator.protocol import Pose
+
+    scenes = Dataset(args.dataset).scenes(family=args.family, split=args.split)[: args.max_scenes]
+    if not scenes:
+        ap.error(f"no {args.family} {args.split} scenes in {args.dataset}")
+    nav = HierarchicalNavigator(args.place_model, stop_threshold=args.stop_threshold,
+                                feature_cache=Path(args.dataset) / ".nolo_cache" / "navigator")
+    rows = []
+    t0 = time.time()
+    sim = None
+    for scene in scenes:
+        if sim is None:
+            sim = make_simulator(scene.backend, scene.simulator_config)
+        sim.load_scene(get_backend(scene.backend).scene(scene.scene_id))
+        labels = scene.labels("dis")
+        to_map = _map_frame(scene.poses[0])
+
+        region = scene.success_region()
+        for ep in scene.episodes(args.protocol)[: args.episodes]:
+            goal = np.asarray(iio.imread(ep.goal_image))[..., :3]
+            nav.reset(scene.frames(), goal, labels.actions, context_static=labels.static)
+            g = nav.map["graph"]
+            truth = np.array([to_map(*p) for p in scene.poses[g.frames]])
+            map_err = float(np.hypot(*(truth[:, :2] - g.poses[:, :2]).T).mean()) * 0.25
+            col = scene.object_column(ep.object_id)
+            goal_right = bool(region[g.frames[nav.goal_nodes[0]], col]) if len(nav.goal_nodes) else False
+            obs = sim.reset(Pose(*ep.start))
+            placed = localised = steps = 0
+            entered = stopped_in = stopped_out = False
+            success = False
+            for _ in range(args.max_steps):
+                a = nav.act(obs.frame)
+                steps += 1
+                est = nav.trace[-1]["pose"]
+                if est is not None:
+                    placed += 1
+                    tx, ty, th = to_map(*obs.pose)
+                    dh = abs((est[2] - th + math.pi) % (2 * math.pi) - math.pi)
+                    localised += math.hypot(est[0] - tx, est[1] - ty) * 0.25 <= 1.0 and dh <= math.radians(45)
+                inside = sim.is_success(obs, ep.object_id)
+                entered |= inside
+                if a == 3:
+                    stopped_in, stopped_out = inside, not inside
+                    success = inside
+                    break
+                obs = sim.step(a)
+                if args.success == "visible" and sim.is_success(obs, ep.object_id):
+                    entered, success = True, True
+                    break
+            rows.append(dict(placed=placed / steps, localised=localised / steps, map_err=map_err, goal_right=goal_right,
+                             success=success, stop_in=stopped_in, stop_out=stopped_out, entered=entered))
+            print(f"{ep.episode_id}: {'success' if success else 'failure'}, {steps} steps, placed {placed / steps:.2f}, "
+                  f"localised {localised / steps:.2f}, goal node right {goal_right} ({time.time() - t0:.0f} s)", file=sys.stderr)
+    r = {k: np.array([row[k] for row in rows], float) for k in rows[0]}
+    stops = r["stop_in"].sum() + r["stop_out"].sum()
+    print(f"{len(rows)} {args.protocol}-start episodes of {len(scenes)} {args.family} {args.split} scenes, "
+          f"success rule {args.success}, STOP at "
+          f"{args.stop_threshold}, at most {args.max_steps} steps\n")
+    print("| SR (%) | placed (% of steps) | localised within 1 m, 45 deg (% of steps) | map error (m) | goal node right (%) "
+          "| STOP precision (%) | STOP recall (%) | false STOPs (% of episodes) |")
+    print("|---|---|---|---|---|---|---|---|")
+    precision = 100 * r["stop_in"].sum() / stops if stops else float("nan")
+    recall = 100 * r["stop_in"].sum() / max(r["entered"].sum(), 1)
+    print(f"| {100 * r['success'].mean():.1f} | {100 * r['placed'].mean():.1f} | {100 * r['localised'].mean():.1f} | "
+          f"{r['map_err'].mean():.2f} | {100 * r['goal_right'].mean():.1f} | {precision:.1f} | {recall:.1f} | "
+          f"{100 * r['stop_out'].mean():.1f} |")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
