@@ -83,8 +83,9 @@ def test_planning_takes_the_shortcut_a_loop_closure_opens():
     g = ContextGraph.from_labels(np.array(out + back), None, cfg=GraphConfig(link_radius=0.6))
     goal = len(out) + len(back)  # the last frame, back at the start
     dist, pred = g.plan([goal])
-    # from the far end the way home is 8 steps, not the walk's 6 turns + 8 steps of frames in time order
-    assert dist[8] <= 8.0 + 1e-6
+    # from the far end the way home is 8 steps (plus the least cost of joining the two views of
+    # the start), not the walk's 6 turns + 8 steps of frames in time order
+    assert dist[8] <= 8.0 + 0.25 + 1e-6
     assert dist[0] <= 0.25 + 1e-6  # frame 0 stands where the goal frame does
     # following the predecessors from frame 4 reaches the goal
     node, hops = 4, 0
@@ -104,3 +105,36 @@ def test_plan_needs_a_goal():
     g = ContextGraph.from_labels(np.array([F] * 5), None)
     with pytest.raises(ValueError, match="at least one goal"):
         g.plan([])
+
+
+@pytest.mark.parametrize("wrong_turns", [1, 2])
+def test_drift_correction_on_the_turn_lattice_undoes_wrong_turn_labels(wrong_turns):
+    from nolo.navigation.posegraph import correct_poses
+
+    # two laps of a square; turns of the second lap's first corner are read as MoveForward
+    true = np.array(square_loop(4, 2))
+    labels = true.copy()
+    lap = len(true) // 2
+    wrong = lap + 4 + np.arange(wrong_turns)  # TurnLefts of the second lap
+    assert (labels[wrong] == L).all()
+    labels[wrong] = F
+    truth = dead_reckon(true)
+    drifted = dead_reckon(labels)
+    assert np.abs(drifted[-1, :2] - truth[-1, :2]).max() > 2  # the second lap is turned away
+    # loop closures: each frame of the second lap is the same place as its twin of the first
+    closures = np.array([(i, i + lap) for i in range(0, lap, 2)])
+    steps = np.hypot(*np.diff(drifted[:, :2], axis=0).T)
+    fixed = correct_poses(drifted, steps, closures, math.radians(30), tolerance=0.0, lattice=True)
+    def heading_error(p):
+        return np.abs((p[:, 2] - truth[:, 2] + np.pi) % (2 * np.pi) - np.pi).mean()
+
+    assert heading_error(fixed) < 0.25 * heading_error(drifted)  # the missing turn is put back
+    # positions: the wrong label's extra step stays, the turned lap comes back
+    before = np.hypot(*(drifted[:, :2] - truth[:, :2]).T).mean()
+    after = np.hypot(*(fixed[:, :2] - truth[:, :2]).T).mean()
+    assert after < 0.7 * before
+    # the default (one turn of tolerance, as measured in closed loop) sees only errors of two turns or more
+    default = correct_poses(drifted, steps, closures, math.radians(30))
+    assert (heading_error(default) < heading_error(drifted)) == (wrong_turns >= 2)
+    # with no closures nothing changes
+    assert np.allclose(correct_poses(drifted, steps, np.zeros((0, 2), int), math.radians(30)), drifted)

@@ -29,8 +29,14 @@ from scipy.sparse import coo_matrix, hstack, identity, vstack
 from scipy.sparse.linalg import lsqr
 
 
-def correct_headings(headings: np.ndarray, closures: np.ndarray, turn: float, slack_cost: float = 0.3) -> np.ndarray:
-    """Corrected (unwrapped) headings of the nodes of a walk, given loop closures (L, 2)."""
+def correct_headings(headings: np.ndarray, closures: np.ndarray, turn: float, slack_cost: float = 0.3,
+                     tolerance: float = 1.05, lattice: bool = False) -> np.ndarray:
+    """Corrected (unwrapped) headings of the nodes of a walk, given loop closures (L, 2): each
+    closure's heading change must be a whole number of turns of 2 pi to within ``tolerance``
+    turns (1.05: the same place may be one turn apart; a single wrong turn label between
+    the two ends is then within tolerance, and only errors of two turns or more are seen, and
+    corrected only to the edge of the tolerance). ``lattice``: round every edge's correction
+    to whole turns (what a wrong label is), best with ``tolerance=0``."""
     h = np.asarray(headings, float)
     n = len(h)
     closures = np.asarray(closures, dtype=np.int64).reshape(-1, 2)
@@ -48,13 +54,15 @@ def correct_headings(headings: np.ndarray, closures: np.ndarray, turn: float, sl
     # sum_{k in [i, j)} (c+ - c-) + s+ - s- within one turn of target
     G = hstack([A, -A, eye, -eye]).tocsr()
     A_ub = vstack([G, -G]).tocsr()
-    tol = 1.05 * turn  # the same place: at most one turn apart in heading
+    tol = tolerance * turn
     b_ub = np.concatenate([target + tol, -(target - tol)])
     cost = np.concatenate([np.ones(2 * m), np.full(2 * L, slack_cost)]) / turn
     res = linprog(cost, A_ub=A_ub, b_ub=b_ub, bounds=(0, None), method="highs")
     if res.status != 0:
         return h.copy()
     c = res.x[:m] - res.x[m:2 * m]
+    if lattice:
+        c = np.rint(c / turn) * turn
     return h + np.concatenate([[0.0], np.cumsum(c)])
 
 
@@ -86,9 +94,10 @@ def correct_positions(steps: np.ndarray, headings: np.ndarray, closures: np.ndar
     return pos
 
 
-def correct_poses(poses: np.ndarray, steps: np.ndarray, closures: np.ndarray, turn: float) -> np.ndarray:
+def correct_poses(poses: np.ndarray, steps: np.ndarray, closures: np.ndarray, turn: float,
+                  tolerance: float = 1.05, lattice: bool = False) -> np.ndarray:
     """Dead-reckoned node poses (N, 3) made consistent with loop closures (L, 2); ``steps``
     (N-1,) is each walk edge's forward distance."""
-    h = correct_headings(poses[:, 2], closures, turn)
+    h = correct_headings(poses[:, 2], closures, turn, tolerance=tolerance, lattice=lattice)
     xy = correct_positions(steps, h, closures)
     return np.concatenate([xy, h[:, None]], 1)
