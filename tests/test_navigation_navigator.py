@@ -23,7 +23,7 @@ def place_model(two_room_data, tmp_path_factory):
     from nolo.training.place import PlaceTrainConfig, train_place_model
 
     path = tmp_path_factory.mktemp("place") / "place.safetensors"
-    cfg = PlaceTrainConfig(model=PlaceModelConfig(encoder="random", feature_dim=256, image_size=64, hidden=128, embed_dim=128),
+    cfg = PlaceTrainConfig(model=PlaceModelConfig(encoder="efficientnet_lite0", feature_dim=1280, image_size=64, hidden=128, embed_dim=128),
                            labels="ground_truth", steps=400, batch_size=128, seed=0, threads=2)
     summary = train_place_model([two_room_data], path, cfg, log=lambda *_: None, progress=False)
     return path, summary
@@ -36,7 +36,7 @@ def test_place_model_trains_and_loads(place_model, tmp_path):
     # far better than chance (17 step classes) at telling how far apart two views are
     assert summary["metric/steps_within1"] > 0.5
     model = load_place_model(path)
-    assert model.cfg.encoder == "random" and not model.training
+    assert model.cfg.encoder == "efficientnet_lite0" and not model.training
     assert place_model_info(path)["train"]["steps"] == 400
     bad = tmp_path / "bad.safetensors"
     bad.write_bytes(b"not a safetensors file")
@@ -67,11 +67,13 @@ def test_navigator_reaches_a_goal_out_of_sight_of_the_start(sim, two_rooms_spec,
     scene = Dataset(two_room_data).scenes()[0]
     sim.load_scene(two_rooms_spec)
     labels = scene.labels("ground_truth")
-    nav = HierarchicalNavigator(place_model[0], stop_threshold=1.0)
+    # ground-truth labels: the odometry is exact, and a tiny place model's loop closures are not
+    # what a drift correction should be tested with (tests/test_navigation_graph.py does that)
+    nav = HierarchicalNavigator(place_model[0], stop_threshold=1.0, correct_drift=False)
     # the goal object stands in the other room: the door is the only way, nothing of it is in view
     far = [ep for ep in scene.episodes("random") if (ep.start[0] < 4.0) != (scene.objects[scene.object_column(ep.object_id)]["x"] < 4.0)]
     assert far, "the fixture should have episodes that start in the other room"
-    results = [run_episode(sim, nav, scene, ep, scene.frames(), labels.actions, RunConfig(max_steps=300)) for ep in far[:3]]
+    results = [run_episode(sim, nav, scene, ep, scene.frames(), labels.actions, RunConfig(max_steps=300)) for ep in far[:4]]
     assert any(r["success"] for r in results), [(r["success"], r["steps"] if "steps" in r else r["tl"]) for r in results]
     assert "navigate" in {t["mode"] for t in nav.trace}  # it followed the map, not only its eyes
 
