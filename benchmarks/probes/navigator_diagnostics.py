@@ -6,11 +6,13 @@
 Runs episodes in closed loop (`--success visible`: the paper's rule, an episode ends when the
 goal is visible within 1 m or at STOP; `stop`: only at STOP, for the STOP scores) and scores each step with the simulator's truth; nothing here feeds back into
 the navigator. The map's frame is placed on the floor plan with the simulator's pose of the
-context video's first frame, and the truth of the map nodes themselves is the video's
-recorded poses, so a drifted map counts against localisation as it should.
+context video's first frame for the map error only; localisation is scored against the
+recorded pose of the node the estimate falls on, so it does not count the map's drift twice.
 
     placed            share of steps with a pose estimate at all
-    localised         share of steps whose estimate is within 1 m and 45 deg of the truth
+    localised         share of steps whose estimate puts the robot at a node whose frame was truly
+                      taken within 1 m and 45 deg of the robot's pose (localisation on the map,
+                      whatever the map's drift)
     map error         mean distance of the map's nodes (corrected odometry) from their true poses
     goal node right   the best goal node is in the goal's success region (goal localisation)
     STOP precision    share of the navigator's STOPs taken inside the success region
@@ -99,9 +101,12 @@ def main(argv: list[str] | None = None) -> int:
                 est = nav.trace[-1]["pose"]
                 if est is not None:
                     placed += 1
-                    tx, ty, th = to_map(*obs.pose)
-                    dh = abs((est[2] - th + math.pi) % (2 * math.pi) - math.pi)
-                    localised += math.hypot(est[0] - tx, est[1] - ty) * 0.25 <= 1.0 and dh <= math.radians(45)
+                    # the node the estimate puts the robot at, and where that node's frame truly was
+                    node = int(g.nearest(est[:2])[0])
+                    nx, nz, nh = scene.poses[g.frames[node]]
+                    heading = nh + (est[2] - g.poses[node, 2])  # the estimate's heading relative to the node's
+                    dh = abs((heading - obs.pose.heading + math.pi) % (2 * math.pi) - math.pi)
+                    localised += math.hypot(nx - obs.pose.x, nz - obs.pose.z) <= 1.0 and dh <= math.radians(45)
                 inside = sim.is_success(obs, ep.object_id)
                 entered |= inside
                 if a == 3:
