@@ -76,3 +76,15 @@ def read_npz(path: str | os.PathLike) -> dict[str, np.ndarray]:
             return {k: data[k] for k in data.files}
     except (ValueError, OSError) as exc:
         raise ValueError(f"damaged array file {path}: {exc}") from None
+
+
+def content_digest(*arrays: np.ndarray) -> str:
+    """A short hash of arrays' shapes, dtypes and bytes: the key of a cached encoding of them."""
+    import hashlib
+
+    h = hashlib.blake2b(digest_size=16)
+    for a in arrays:
+        a = np.ascontiguousarray(a)
+        h.update(str((a.shape, a.dtype.str)).encode())
+        h.update(a.data)
+    return h.hexdigest()

@@ -160,11 +160,12 @@ class TopologicalPolicy:
         self.n = n
 
     def reset(self, context_frames, goal_image, context_actions=None, seed: int | None = None) -> None:
-        from nolo.serving.policy import _digest, load_image, load_video
+        from nolo.fileio import content_digest
+        from nolo.serving.policy import load_image, load_video
 
         frames = load_video(context_frames)
         goal = load_image(goal_image)
-        key = _digest(frames) if context_actions is None else _digest(frames, np.asarray(context_actions, dtype=np.int64))
+        key = content_digest(frames) if context_actions is None else content_digest(frames, np.asarray(context_actions, dtype=np.int64))
         if key != self._graph_key:
             if context_actions is None:
                 from nolo.labeling import label_video

@@ -50,6 +50,7 @@ import numpy as np
 import torch
 
 from nolo.actions import Action
+from nolo.fileio import content_digest
 from nolo.navigation.graph import ContextGraph, GraphConfig
 from nolo.navigation.localisation import LocaliserConfig, ParticleLocaliser
 from nolo.navigation.odometry import wrap
@@ -101,17 +102,6 @@ class NavigatorConfig:
     """Steps spent at a goal node without recognising the goal before it is given up for the next."""
 
 
-def _digest(*arrays: np.ndarray) -> str:
-    import hashlib
-
-    h = hashlib.blake2b(digest_size=16)
-    for a in arrays:
-        a = np.ascontiguousarray(a)
-        h.update(str((a.shape, a.dtype.str)).encode())
-        h.update(a.data)
-    return h.hexdigest()
-
-
 class HierarchicalNavigator:
     """NOLO-H; see the module docstring. ``reset`` / ``act`` as every nolo navigator."""
 
@@ -150,6 +140,10 @@ class HierarchicalNavigator:
         self.mcfg = self.model.cfg
         self.encoder = build_goal_encoder(self.mcfg.encoder, self.mcfg.encoder_weights)
         self.turn = math.radians(self.mcfg.turn_degrees)
+        if feature_cache is not None:
+            from nolo.validation import check_output_dir
+
+            check_output_dir(feature_cache, "feature_cache")
         self.feature_cache = None if feature_cache is None else Path(feature_cache)
         self.seed = int(seed)
         self.label_backend = label_backend
@@ -206,7 +200,8 @@ class HierarchicalNavigator:
         from nolo.serving.policy import load_video
 
         frames = load_video(context_frames)
-        key = _digest(frames) if context_actions is None else _digest(frames, np.asarray(context_actions, np.int64))
+        frames_key = content_digest(frames)  # hashed once: the map cache and the feature cache both key on it
+        key = frames_key if context_actions is None else frames_key + content_digest(np.asarray(context_actions, np.int64))
         if key in self._maps:
             self._maps.move_to_end(key)
             self.map = self._maps[key]
@@ -224,7 +219,7 @@ class HierarchicalNavigator:
         if actions.shape != (len(frames) - 1,):
             raise ValueError(f"need N-1 = {len(frames) - 1} context actions, got shape {actions.shape}")
         walk = ContextGraph.from_labels(actions, context_static, self.mcfg.turn_degrees, self.cfg.graph)
-        feats = self._video_features(frames, _digest(frames))[torch.from_numpy(walk.frames)]
+        feats = self._video_features(frames, frames_key)[torch.from_numpy(walk.frames)]
         mean = feats.mean(0)
         with torch.no_grad():
             emb = self.model.embed(feats, mean)
@@ -332,9 +327,11 @@ class HierarchicalNavigator:
     def _replan(self) -> None:
         if self.map["graph"] is None:
             self.active_goals, self.cost, self.pred = np.zeros(0, np.int64), None, None
+            self.active_goal_set = set()
             return
         goals = [int(g) for g in self.goal_nodes if int(g) not in self.given_up]
         self.active_goals = np.asarray(goals, dtype=np.int64)
+        self.active_goal_set = set(goals)
         if len(goals) == 0:
             self.cost, self.pred = None, None
             return
@@ -469,13 +466,13 @@ class HierarchicalNavigator:
         step["map_node"] = node
         if not np.isfinite(self.cost[node]):
             return self._explore(blocked), "explore"
-        if self.pred[node] < 0 or node in set(self.active_goals.tolist()) and dist <= 1.0:
+        if self.pred[node] < 0 or node in self.active_goal_set and dist <= 1.0:
             # at a goal node: face its view; give it up if the goal does not show
             goal_h = g.poses[node, 2]
             self.at_goal_steps += 1
             if self.at_goal_steps > cfg.goal_visit_steps:
                 near = g.tree.query_ball_point(g.poses[node, :2], 2.0)
-                self.given_up.update(int(n) for n in near if n in set(self.active_goals.tolist()))
+                self.given_up.update(int(n) for n in near if n in self.active_goal_set)
                 self.given_up.add(node)
                 self.at_goal_steps = 0
                 self._replan()

@@ -51,7 +51,6 @@ every K recurrent steps: training unrolls the state over `train.horizon` steps o
 
 from __future__ import annotations
 
-import hashlib
 import os
 from collections import OrderedDict
 from pathlib import Path
@@ -60,6 +59,7 @@ import numpy as np
 import torch
 
 from nolo.actions import Action, from_semantic
+from nolo.fileio import content_digest
 from nolo.model.vn_bert import StepOutput, allowed_actions
 
 CONTEXT_CACHE_SIZE = 4
@@ -132,15 +132,6 @@ def load_video(video) -> np.ndarray:
     return arr
 
 
-def _digest(*arrays: np.ndarray) -> str:
-    h = hashlib.blake2b(digest_size=16)
-    for a in arrays:
-        a = np.ascontiguousarray(a)
-        h.update(str((a.shape, a.dtype.str)).encode())
-        h.update(a.data)
-    return h.hexdigest()
-
-
 class NoloPolicy:
     """The trained in-context policy; see the module docstring."""
 
@@ -209,7 +200,7 @@ class NoloPolicy:
         if not self.use_context:
             self._start(self._empty_memory(), goal, seed)
             return
-        labels_key = "" if context_actions is None else _digest(np.asarray(context_actions, dtype=np.int64))
+        labels_key = "" if context_actions is None else content_digest(np.asarray(context_actions, dtype=np.int64))
         file_key = None
         if isinstance(context, (str, os.PathLike)) and Path(context).is_file():
             # a file seen before (same size and modification time) is not decoded again
@@ -219,7 +210,7 @@ class NoloPolicy:
         memory = self._cache.get(key) if key else None
         if memory is None:
             frames = load_video(context)
-            key = _digest(frames) + labels_key
+            key = content_digest(frames) + labels_key
             if file_key:
                 self._file_keys[file_key] = key
             memory = self._cache.get(key)
