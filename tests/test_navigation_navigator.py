@@ -1,31 +1,53 @@
 """The place model and the hierarchical navigator (NOLO-H) end to end on a small two-room house."""
 
-import numpy as np
+import dataclasses
+
 import pytest
 
 from nolo.data.dataset import Dataset
+from tests.helpers.floor_plans import box, make_spec, room
 
 pytestmark = pytest.mark.slow
 
 
 @pytest.fixture(scope="module")
-def two_room_data(sim, two_rooms_spec, tmp_path_factory):
+def nav_rooms_spec(two_rooms_spec):
+    """The two-room house with brick walls in room A: rooms that look alike cannot be told apart
+    from one view, by people or by a place model trained on one house."""
+    a, b = two_rooms_spec.rooms
+    return dataclasses.replace(two_rooms_spec, rooms=(dataclasses.replace(a, wall_tex="brick_wall"), b))
+
+
+@pytest.fixture(scope="module")
+def two_room_data(sim, nav_rooms_spec, tmp_path_factory):
     from nolo.data.collect import CollectConfig, collect_scene
 
     root = tmp_path_factory.mktemp("navds")
-    collect_scene(sim, two_rooms_spec, root, CollectConfig(num_frames=400, rollouts=2, goal_views=2, episodes_per_goal=4))
+    collect_scene(sim, nav_rooms_spec, root, CollectConfig(num_frames=400, rollouts=2, goal_views=2, episodes_per_goal=4))
     return root
 
 
 @pytest.fixture(scope="module")
-def place_model(two_room_data, tmp_path_factory):
+def other_house(sim, tmp_path_factory):
+    """A second house (one concrete room, a red box): the place model's "another house" pairs,
+    and a goal that the two-room video never shows."""
+    from nolo.data.collect import CollectConfig, collect_scene
+
+    root = tmp_path_factory.mktemp("otherds")
+    spec = make_spec([dataclasses.replace(room(0, 5, 0, 3), wall_tex="concrete")], (), [box(0, 4.0, 1.5, colour="red")], topology=2)
+    collect_scene(sim, spec, root, CollectConfig(num_frames=300, rollouts=1, goal_views=2, episodes_per_goal=2))
+    return root
+
+
+@pytest.fixture(scope="module")
+def place_model(two_room_data, other_house, tmp_path_factory):
     from nolo.model.place_model import PlaceModelConfig
     from nolo.training.place import PlaceTrainConfig, train_place_model
 
     path = tmp_path_factory.mktemp("place") / "place.safetensors"
     cfg = PlaceTrainConfig(model=PlaceModelConfig(encoder="efficientnet_lite0", feature_dim=1280, image_size=64, hidden=128, embed_dim=128),
                            labels="ground_truth", steps=400, batch_size=128, seed=0, threads=2)
-    summary = train_place_model([two_room_data], path, cfg, log=lambda *_: None, progress=False)
+    summary = train_place_model([two_room_data, other_house], path, cfg, log=lambda *_: None, progress=False)
     return path, summary
 
 
@@ -46,7 +68,7 @@ def test_place_model_trains_and_loads(place_model, tmp_path):
         load_place_model(tmp_path / "missing.safetensors")
 
 
-def test_goal_not_in_video_for_a_goal_of_another_scene(place_model, two_room_data):
+def test_goal_not_in_video_for_a_goal_of_another_scene(place_model, two_room_data, other_house):
     from nolo.navigation import HierarchicalNavigator
 
     scene = Dataset(two_room_data).scenes()[0]
@@ -55,17 +77,18 @@ def test_goal_not_in_video_for_a_goal_of_another_scene(place_model, two_room_dat
     own = scene.goal_image(scene.goals[0])
     nav.reset(frames, own, labels.actions, context_static=labels.static)
     assert nav.goal_in_video and len(nav.goal_nodes) >= 1
-    # a uniform grey picture is nothing the video shows
-    nav.reset(frames, np.full_like(own, 127), labels.actions, context_static=labels.static)
-    assert not nav.goal_in_video or nav.goal_confidence[0] < 0.5 * nav.goal_scores.max(initial=1.0) + 0.5
+    # the red box of the other house is nowhere in this video
+    other = Dataset(other_house).scenes()[0]
+    nav.reset(frames, other.goal_image(other.goals[0]), labels.actions, context_static=labels.static)
+    assert not nav.goal_in_video
 
 
-def test_navigator_reaches_a_goal_out_of_sight_of_the_start(sim, two_rooms_spec, place_model, two_room_data):
+def test_navigator_reaches_a_goal_out_of_sight_of_the_start(sim, nav_rooms_spec, place_model, two_room_data):
     from nolo.evaluation.episode import RunConfig, run_episode
     from nolo.navigation import HierarchicalNavigator
 
     scene = Dataset(two_room_data).scenes()[0]
-    sim.load_scene(two_rooms_spec)
+    sim.load_scene(nav_rooms_spec)
     labels = scene.labels("ground_truth")
     # ground-truth labels: the odometry is exact, and a tiny place model's loop closures are not
     # what a drift correction should be tested with (tests/test_navigation_graph.py does that)
@@ -73,12 +96,16 @@ def test_navigator_reaches_a_goal_out_of_sight_of_the_start(sim, two_rooms_spec,
     # the goal object stands in the other room: the door is the only way, nothing of it is in view
     far = [ep for ep in scene.episodes("random") if (ep.start[0] < 4.0) != (scene.objects[scene.object_column(ep.object_id)]["x"] < 4.0)]
     assert far, "the fixture should have episodes that start in the other room"
-    results = [run_episode(sim, nav, scene, ep, scene.frames(), labels.actions, RunConfig(max_steps=300)) for ep in far[:4]]
-    assert any(r["success"] for r in results), [(r["success"], r["steps"] if "steps" in r else r["tl"]) for r in results]
-    assert "navigate" in {t["mode"] for t in nav.trace}  # it followed the map, not only its eyes
+    results, modes = [], set()
+    for ep in far[:8]:
+        results.append(run_episode(sim, nav, scene, ep, scene.frames(), labels.actions, RunConfig(max_steps=300)))
+        modes |= {t["mode"] for t in nav.trace}
+    # measured over 4 seeds of this fixture's place model: 3-5 of the 8 reached (2 asked, for other CPUs' rounding)
+    assert sum(r["success"] for r in results) >= 2, [(r["success"], r["tl"]) for r in results]
+    assert "navigate" in modes  # it followed the map, not only its eyes
 
 
-def test_a_nolo_run_as_the_local_policy(sim, two_rooms_spec, place_model, two_room_data, tmp_path):
+def test_a_nolo_run_as_the_local_policy(sim, nav_rooms_spec, place_model, two_room_data, tmp_path):
     from nolo.evaluation.episode import RunConfig, run_episode
     from nolo.navigation import HierarchicalNavigator
     from nolo.training import train
@@ -87,7 +114,7 @@ def test_a_nolo_run_as_the_local_policy(sim, two_rooms_spec, place_model, two_ro
     run = tmp_path / "nolo"
     train("cpu", two_room_data, run, TINY_OVERRIDES + " train.labels=ground_truth train.steps=2 train.family=apartments")
     scene = Dataset(two_room_data).scenes()[0]
-    sim.load_scene(two_rooms_spec)
+    sim.load_scene(nav_rooms_spec)
     labels = scene.labels("ground_truth")
     nav = HierarchicalNavigator(place_model[0], local_policy=run, stop_threshold=1.0)
     ep = scene.episodes("random")[0]

@@ -33,6 +33,9 @@ Each step (`act`):
 * at a goal node that does not show the goal, face the node's view, then give the node up and
   plan to the next one;
 * STOP when P(the goal view is at most `stop_steps` away) exceeds `stop_threshold`;
+* when its own moves have not taken it `stall_distance` steps in `stall_window` steps, it is
+  stuck (a corner, a waypoint behind a wall, an approach to something that only looks like
+  the goal): it drops its pose estimate and walks as the collector does for a while;
 * before it is placed on the map it turns on the spot (views to localise from); when it cannot
   be placed, or the goal is not in the video, it explores as the collector walks (forward
   until blocked, then turn), looking for the goal and for places it knows.
@@ -100,6 +103,13 @@ class NavigatorConfig:
     """... with at least this probability (1.0 or more: never STOP)."""
     goal_visit_steps: int = 6
     """Steps spent at a goal node without recognising the goal before it is given up for the next."""
+    stall_window: int = 24
+    """Progress check: over this many steps the robot's own moves must take it ..."""
+    stall_distance: float = 2.0
+    """... at least this many steps from where it was, or it is stuck (turning in a corner, an
+    approach to a look-alike, a waypoint behind a wall): it drops its pose estimate and ..."""
+    escape_steps: int = 16
+    """... walks as the collector does for this many steps, approach off, before it plans again."""
 
 
 class HierarchicalNavigator:
@@ -322,6 +332,10 @@ class HierarchicalNavigator:
         self.explore_turns = 0
         self.explore_dir = int(Action.TURN_LEFT)
         self.look_around = 0
+        self.own_xy = (0.0, 0.0)  # the robot's own odometry, map-free: what the progress check reads
+        self.own_heading = 0.0
+        self.recent: list[tuple[float, float]] = []
+        self.escape = 0
         self.trace: list[dict] = []  # per step: pose estimate, node, waypoint, mode (for pictures and probes)
 
     def _replan(self) -> None:
@@ -355,6 +369,10 @@ class HierarchicalNavigator:
 
     def _dead_reckon(self, action: int, blocked: bool) -> None:
         """Carry the pose estimate by the robot's own move (exact steps and turns)."""
+        if action == Action.MOVE_FORWARD and not blocked:
+            self.own_xy = (self.own_xy[0] + math.cos(self.own_heading), self.own_xy[1] + math.sin(self.own_heading))
+        elif action in (Action.TURN_LEFT, Action.TURN_RIGHT):
+            self.own_heading += self.turn if action == Action.TURN_LEFT else -self.turn
         if self.pose is None:
             return
         x, y, h = self.pose
@@ -388,9 +406,10 @@ class HierarchicalNavigator:
             return int(Action.TURN_LEFT if bearing > 0 else Action.TURN_RIGHT)
         return int(Action.MOVE_FORWARD)
 
-    def _explore(self, blocked: bool) -> int:
-        """The local policy's action, or the collector's walk: forward until blocked, then 1-3 turns one way."""
-        if self.local_action is not None:
+    def _explore(self, blocked: bool, collector: bool = False) -> int:
+        """The local policy's action, or (always when ``collector``) the collector's walk:
+        forward until blocked, then 1-3 turns one way."""
+        if self.local_action is not None and not collector:
             return self.local_action
         if self.explore_turns > 0:
             self.explore_turns -= 1
@@ -409,10 +428,12 @@ class HierarchicalNavigator:
         frame = np.asarray(observation)
         blocked = self._blocked(frame)
         e_obs = self._embed(self._features(frame))[0]
-        if self.localiser is not None:
-            if self.last_action is not None:
+        if self.last_action is not None:
+            if self.localiser is not None:
                 self.localiser.move(self.last_action, blocked)
-                self._dead_reckon(self.last_action, blocked)
+            self._dead_reckon(self.last_action, blocked)
+        self.recent = (self.recent + [self.own_xy])[-self.cfg.stall_window:]
+        if self.localiser is not None:
             match = self.model.pair(e_obs, self.map["emb"]).within(self.cfg.localiser.match_steps).numpy()
             self.localiser.observe(match)
             self._track(*self.localiser.estimate())
@@ -437,6 +458,12 @@ class HierarchicalNavigator:
         step["p_stop"] = round(p_stop, 3)
         if p_stop >= cfg.stop_threshold:
             return int(Action.STOP), "stop"
+        if self.escape == 0 and len(self.recent) >= cfg.stall_window and math.dist(self.recent[0], self.recent[-1]) < cfg.stall_distance:
+            self.escape, self.recent = cfg.escape_steps, []
+            self.pose, self.look_around, self.detour = None, 12, 0  # placed again from fresh views after the escape
+        if self.escape > 0:
+            self.escape -= 1
+            return self._explore(blocked, collector=True), "escape"
         if float(to_goal.within(cfg.approach_steps)) >= cfg.approach_threshold:
             if self.local_action is not None:
                 return self.local_action, "approach"
