@@ -327,7 +327,7 @@ class MuJoCoWalker(Kinematic):
 # ViZDoom ----------------------------------------------------------------------------------------
 
 
-def doom_rollout(spec: Spec, rng: np.random.Generator):
+def doom_rollout(spec: Spec, rng: np.random.Generator, seed: int | None = None):
     """Doom's own physics: thrust for `spec.step` tics; turns by an exact angle (delta button).
     settle: idle until the player has stopped (clean steps); else the frame is taken 2 tics after
     the thrust, and the rest of the glide lands in the next pair (momentum)."""
@@ -349,7 +349,7 @@ def doom_rollout(spec: Spec, rng: np.random.Generator):
     g.set_render_crosshair(False)
     g.set_render_messages(False)
     g.set_episode_timeout(10**7)
-    g.set_seed(int(spec.seed))
+    g.set_seed(int(spec.seed if seed is None else seed))
     g.set_mode(vzd.Mode.PLAYER)
     g.set_available_buttons([vzd.Button.MOVE_FORWARD, vzd.Button.TURN_LEFT_RIGHT_DELTA])
     g.set_available_game_variables([vzd.GameVariable.POSITION_X, vzd.GameVariable.POSITION_Y, vzd.GameVariable.ANGLE,
@@ -412,7 +412,16 @@ def doom_rollout(spec: Spec, rng: np.random.Generator):
 def render(spec: Spec):
     rng = np.random.default_rng(spec.seed)
     if spec.engine == "doom":
-        return doom_rollout(spec, rng)
+        # my_way_home ends when the player finds the armour: take the first seed whose walk lasts
+        # the whole video (deterministic: the same seeds are tried in the same order).
+        best = None
+        for k in range(8):
+            got = doom_rollout(spec, np.random.default_rng(spec.seed + 1000 * k), seed=spec.seed + 1000 * k)
+            if best is None or len(got[1]) > len(best[1]):
+                best = got
+            if len(got[1]) >= spec.steps:
+                break
+        return best
     walker = {"miniworld": MiniWorldWalker, "mujoco": MuJoCoWalker}[spec.engine](spec, rng)
     try:
         return walker.run()
