@@ -38,6 +38,8 @@ FORWARD_ZOOMS = (1.0, 1.3, 1.7)
 # a turn in front of a nearly blank wall can change the frame by as little as 0.2-1 grey
 # levels, and those pairs are better left to the hypotheses than called blocked.
 STATIC_MAD = 0.25
+# Mean grey-level change between two frames below which no exposure correction is made.
+EXPOSURE_TOLERANCE = 1.0
 CALIB_SHIFTS = (0.08, 0.8)  # turn shifts searched, fraction of width (30 deg: ~0.2 at 110 deg FOV, ~0.8 at 40)
 CALIB_PAIRS = 60
 # Horizontal fields of view tried for the exact turn model (degrees); a phone's main camera is ~65-75.
@@ -109,6 +111,7 @@ class DenseScorer:
                 continue
             # Replicated borders keep the flow from locking onto an artificial black edge.
             bw = cv2.remap(b, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+            bw = match_exposure(a, bw, valid8)
             if not refine:  # the same quantities as below without the flow (masked means: fast)
                 res = cv2.mean(cv2.absdiff(bw, a), mask=valid8)[0]
                 out[i] = float(res / (cv2.mean(tex, mask=valid8)[0] + TEXTURE_FLOOR))
@@ -186,6 +189,26 @@ def _texture(img: np.ndarray) -> np.ndarray:
 
 def _mad(a: np.ndarray, b: np.ndarray) -> float:
     return float(cv2.absdiff(a, b).mean())
+
+
+def match_exposure(a: np.ndarray, b: np.ndarray, mask: np.ndarray | None = None) -> np.ndarray:
+    """``b`` with the mean and contrast of ``a`` over ``mask`` (a gain and an offset for the whole frame).
+
+    The scorer calls it per hypothesis, on the part of the view both frames share under it: a
+    turn that brings a brighter wall into view does not count as an exposure change.
+
+    A camera's auto exposure (or a flickering light) changes the brightness of the whole frame
+    from one picture to the next; without this a brightness change outweighs the motion in
+    every photometric residual. A change under EXPOSURE_TOLERANCE is left alone (a rendered
+    or steady video is compared exactly as before).
+    """
+    ma, sa = cv2.meanStdDev(a, mask=mask)
+    mb, sb = cv2.meanStdDev(b, mask=mask)
+    ma, sa, mb, sb = float(ma[0, 0]), float(sa[0, 0]), float(mb[0, 0]), float(sb[0, 0])
+    if sb < 1.0 or (abs(ma - mb) < EXPOSURE_TOLERANCE and abs(sa / sb - 1.0) < 0.02):
+        return b
+    g = float(np.clip(sa / sb, 0.5, 2.0))
+    return cv2.convertScaleAbs(b, alpha=g, beta=ma - g * mb)
 
 
 def calibrate_turn_shift(scorer, states: list, e_forward: np.ndarray, width: int) -> dict[str, Any]:
@@ -302,9 +325,34 @@ def turn_hypotheses(calib: dict[str, Any]) -> list[tuple[str, Any]]:
     return [("shift", c), ("shift", -c)]
 
 
+# Turn magnitudes tried per pair, relative to the calibrated turn: partial turns (a move that
+# starts or ends within the frame interval, momentum, a turn of another angle) and a calibration
+# a little off. Searched on the warp alone (cheap); only the best of each sign is scored with flow.
+TURN_SCALES = (1.0,)
+
+
+def scaled_turn(h: tuple[str, Any], k: float) -> tuple[str, Any]:
+    kind, p = h
+    if kind == "yaw":
+        return kind, (p[0] * k, *p[1:])
+    return kind, p * k
+
+
+def turn_errors(scorer, state, turns: list[tuple[str, Any]]) -> tuple[np.ndarray, np.ndarray]:
+    """Residuals of the best left and right turn over TURN_SCALES, and the scale each chose."""
+    hyps = [scaled_turn(h, k) for h in turns for k in TURN_SCALES]
+    n = len(TURN_SCALES)
+    coarse = scorer.errors(state, hyps, refine=False)
+    coarse = np.where(np.isfinite(coarse), coarse, np.inf)
+    pick = [int(coarse[:n].argmin()), n + int(coarse[n:].argmin())]
+    e = scorer.errors(state, [hyps[k] for k in pick])
+    return e, np.array([TURN_SCALES[pick[0]], TURN_SCALES[pick[1] - n]])
+
+
 def static_flags(frames: list[np.ndarray]) -> np.ndarray:
     """(N-1,) bool: adjacent grey frames that are (almost) the same picture (a blocked move)."""
-    return np.array([_mad(frames[t], frames[t + 1]) < STATIC_MAD for t in range(len(frames) - 1)], dtype=bool)
+    return np.array([_mad(frames[t], match_exposure(frames[t], frames[t + 1])) < STATIC_MAD for t in range(len(frames) - 1)],
+                    dtype=bool)
 
 
 def label_pairs(frames: list[np.ndarray], scorer, static_frames: list[np.ndarray] | None = None):
@@ -322,6 +370,7 @@ def label_pairs(frames: list[np.ndarray], scorer, static_frames: list[np.ndarray
     near = [("zoom", FORWARD_ZOOMS[0])]
     far = [("zoom", z) for z in FORWARD_ZOOMS[1:]]
     zoomed = np.zeros(n, dtype=bool)
+    scales = np.ones((n, 2))
 
     def add_zooms(t: int) -> None:
         # The stronger zooms only matter where forward motion is not already the best explanation.
@@ -347,7 +396,7 @@ def label_pairs(frames: list[np.ndarray], scorer, static_frames: list[np.ndarray
         if static[t]:
             continue
         if turns is not None:
-            errors[t, 1:] = scorer.errors(states[t], turns)
+            errors[t, 1:], scales[t] = turn_errors(scorer, states[t], turns)
         if not np.isfinite(errors[t, 0]) or np.nanmin(errors[t]) < errors[t, 0]:
             add_zooms(t)
     actions, confidence, tau = decide(errors, static)
