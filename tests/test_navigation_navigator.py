@@ -81,6 +81,13 @@ def test_goal_not_in_video_for_a_goal_of_another_scene(place_model, two_room_dat
     other = Dataset(other_house).scenes()[0]
     nav.reset(frames, other.goal_image(other.goals[0]), labels.actions, context_static=labels.static)
     assert not nav.goal_in_video
+    # nodes ranked by the centred frozen features instead: the same map, the same absence call
+    by_features = HierarchicalNavigator(place_model[0], goal_match="features")
+    by_features.reset(frames, own, labels.actions, context_static=labels.static)
+    assert by_features.goal_in_video and 1 <= len(by_features.goal_nodes) <= by_features.cfg.max_goal_nodes
+    assert by_features.goal_scores[by_features.goal_nodes[0]] == pytest.approx(1.0)  # the best cosine scores 1
+    with pytest.raises(ValueError, match="goal_match"):
+        HierarchicalNavigator(place_model[0], goal_match="nearest")
 
 
 def test_navigator_reaches_a_goal_out_of_sight_of_the_start(sim, nav_rooms_spec, place_model, two_room_data):

@@ -2,7 +2,7 @@
 
     .venv/bin/python benchmarks/probes/goal_localisation.py DATASET [--family apartments] [--split unseen_room]
         [--descriptor thumbnail efficientnet_lite0] [--place-model runs/place.safetensors ...]
-        [--image-size 128] [--max-scenes N]
+        [--goal-match place features blend] [--image-size 128] [--max-scenes N]
 
 A navigator that uses the context video must tell where in the video the goal object was
 seen. Each goal image of the split is matched to one context frame and the frame is scored
@@ -45,10 +45,11 @@ class PlaceMatcher:
     """Goal scores of the context frames from a place model, through the navigator's own map
     (nolo.navigation.HierarchicalNavigator.prepare / locate_goal): what NOLO-H plans with."""
 
-    def __init__(self, path: str, goal_steps: int, labels: str, feature_cache: Path | None):
+    def __init__(self, path: str, goal_steps: int, labels: str, feature_cache: Path | None, goal_match: str = "place"):
         from nolo.navigation import HierarchicalNavigator
 
-        self.nav = HierarchicalNavigator(path, goal_steps=goal_steps, feature_cache=feature_cache, num_threads=None)
+        self.nav = HierarchicalNavigator(path, goal_steps=goal_steps, feature_cache=feature_cache, num_threads=None,
+                                         goal_match=goal_match)
         self.labels = labels
 
     def scores(self, scene, images: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -103,6 +104,8 @@ def main(argv: list[str] | None = None) -> int:
                     help="a frame shows the goal when the goal view is at most this many steps away")
     ap.add_argument("--absent", type=float, default=NavigatorConfig.goal_absent,
                     help="'goal not in this video' below this best goal score")
+    ap.add_argument("--goal-match", nargs="*", default=["place"], choices=["place", "features", "blend"],
+                    help="how the navigator ranks nodes for the goal (NavigatorConfig.goal_match); one row each")
     ap.add_argument("--labels", default="dis", help="label set that gives the navigator's odometry")
     ap.add_argument("--image-size", type=int, default=128, help="side, pixels, frames are resized to for an encoder (cpu preset: 128)")
     ap.add_argument("--max-scenes", type=int, default=None)
@@ -124,7 +127,8 @@ def main(argv: list[str] | None = None) -> int:
     try:
         descriptors = {d: FrameDescriptor(d, image_size=args.image_size) for d in args.descriptor}
         cache = root / ".nolo_cache" / "navigator"
-        places = {f"place:{Path(p).stem}": PlaceMatcher(p, args.goal_steps, args.labels, cache) for p in args.place_model}
+        places = {f"place:{Path(p).stem}:{gm}": PlaceMatcher(p, args.goal_steps, args.labels, cache, gm)
+                  for p in args.place_model for gm in args.goal_match}
     except ValueError as exc:
         ap.error(str(exc))
     scenes = Dataset(root).scenes(family=args.family, split=args.split)[: args.max_scenes]

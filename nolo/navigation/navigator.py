@@ -75,6 +75,13 @@ class NavigatorConfig:
     """Goal nodes: every node scoring at least this share of the best score ..."""
     max_goal_nodes: int = 12
     """... at most this many of them."""
+    goal_match: str = "place"
+    """How nodes are ranked for the goal: "place" (the place model's P(goal view within
+    `goal_steps`)), "features" (cosine of the frozen features centred on the video's mean,
+    the topological baseline's match) or "blend" (their product). "Goal not in this video"
+    is the place model's call in all three."""
+    goal_temperature: float = 0.05
+    """Cosine gap to the best node that divides a node's feature score by e ("features", "blend")."""
     localiser: LocaliserConfig = field(default_factory=LocaliserConfig)
     """How the robot is placed on the map (nolo.navigation.localisation)."""
     correct_drift: bool = True
@@ -143,6 +150,8 @@ class HierarchicalNavigator:
                 setattr(cfg, k, type(getattr(cfg, k))(v))
             else:
                 raise ValueError(f"unknown navigator option {k!r}")
+        if cfg.goal_match not in ("place", "features", "blend"):
+            raise ValueError(f"goal_match must be place, features or blend, got {cfg.goal_match!r}")
         self.cfg = cfg
         if num_threads:
             torch.set_num_threads(int(num_threads))
@@ -242,7 +251,8 @@ class HierarchicalNavigator:
             poses = correct_poses(walk.poses, steps, closures, self.turn)
         graph = ContextGraph(poses, walk.frames, self.cfg.graph)
         graph.add_closures(closures)
-        m = {"graph": graph, "mean": mean, "emb": emb, "closures": closures, "odometry": walk.poses}
+        m = {"graph": graph, "mean": mean, "emb": emb, "closures": closures, "odometry": walk.poses,
+             "unit": torch.nn.functional.normalize(feats - mean, dim=1)}
         self.map = m
         self._maps[key] = m
         while len(self._maps) > CACHE_SIZE:
@@ -277,19 +287,28 @@ class HierarchicalNavigator:
     def _goal_embedding(self, goal_image) -> torch.Tensor:
         from nolo.serving.policy import load_image
 
-        return self._embed(self._features(load_image(goal_image)))[0]
+        self.goal_features = self._features(load_image(goal_image))
+        return self._embed(self.goal_features)[0]
 
     @torch.no_grad()
     def locate_goal(self, goal_image) -> tuple[np.ndarray, np.ndarray]:
-        """Goal nodes and their scores (best first): P(goal view within goal_steps of the node)."""
+        """Goal nodes (best first) and the place model's P(goal view within goal_steps of the
+        node) at each; ``goal_scores`` keeps every node's ranking score (`goal_match`)."""
         e_goal = self._goal_embedding(goal_image)
-        score = self.model.pair(self.map["emb"], e_goal).within(self.cfg.goal_steps).numpy()
+        place = self.model.pair(self.map["emb"], e_goal).within(self.cfg.goal_steps).numpy()
         self.goal_embedding = e_goal
+        score = place
+        if self.cfg.goal_match in ("features", "blend"):
+            g = torch.nn.functional.normalize(self.goal_features[0] - self.map["mean"], dim=0)
+            cos = (self.map["unit"] @ g).numpy()
+            near_best = np.exp((cos - cos.max()) / self.cfg.goal_temperature)
+            score = near_best if self.cfg.goal_match == "features" else place * near_best
         order = np.argsort(-score)
         best = float(score[order[0]])
         keep = order[(score[order] >= self.cfg.goal_relative * best)][: self.cfg.max_goal_nodes]
         self.goal_scores = score
-        return keep, score[keep]
+        self.goal_present = float(place.max())
+        return keep, place[keep]
 
     def reset(self, context_frames, goal_image, context_actions=None, seed: int | None = None,
               context_static=None) -> None:
@@ -301,10 +320,11 @@ class HierarchicalNavigator:
             self.map = {"graph": None, "mean": self.model.global_mean, "emb": None}
             self.goal_embedding = self._goal_embedding(goal_image)
             self.goal_nodes, self.goal_confidence, self.goal_scores = np.zeros(0, np.int64), np.zeros(1), np.zeros(0)
+            self.goal_present = 0.0
         else:
             self.prepare(context_frames, context_actions, context_static)
             self.goal_nodes, self.goal_confidence = self.locate_goal(goal_image)
-        self.goal_in_video = bool(self.goal_confidence[0] >= self.cfg.goal_absent)
+        self.goal_in_video = bool(self.goal_present >= self.cfg.goal_absent)
         self.rng = np.random.default_rng(self.seed if seed is None else [self.seed, int(seed)])
         self.given_up: set[int] = set()
         if self.local is not None:  # without a video it runs as the paper's NOLO-C: no context
