@@ -2,6 +2,7 @@
 
     .venv/bin/python benchmarks/probes/navigator_diagnostics.py PLACE_MODEL DATASET [--family apartments]
         [--split unseen_room] [--protocol random] [--episodes 1] [--max-steps 500] [--stop-threshold 0.7]
+        [--set goal_match=features view_match=blend ...]
 
 Runs episodes in closed loop (`--success visible`: the paper's rule, an episode ends when the
 goal is visible within 1 m or at STOP; `stop`: only at STOP, for the STOP scores) and scores each step with the simulator's truth; nothing here feeds back into
@@ -55,7 +56,12 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--success", default="visible", choices=["visible", "stop"],
                     help="visible: an episode ends in the success region (the paper); stop: only at STOP (Habitat)")
     ap.add_argument("--max-scenes", type=int, default=None)
+    ap.add_argument("--set", nargs="*", default=[], metavar="KEY=VALUE",
+                    help="navigator options (NavigatorConfig fields), e.g. goal_match=features view_match=blend")
     args = ap.parse_args(argv)
+    options = dict(kv.split("=", 1) for kv in args.set if "=" in kv)
+    if len(options) != len(args.set):
+        ap.error("--set takes KEY=VALUE pairs")
     if not Path(args.place_model).is_file():
         ap.error(f"place model not found: {args.place_model}")
     if args.episodes < 1 or args.max_steps < 1:
@@ -70,8 +76,11 @@ def main(argv: list[str] | None = None) -> int:
     scenes = Dataset(args.dataset).scenes(family=args.family, split=args.split)[: args.max_scenes]
     if not scenes:
         ap.error(f"no {args.family} {args.split} scenes in {args.dataset}")
-    nav = HierarchicalNavigator(args.place_model, stop_threshold=args.stop_threshold,
-                                feature_cache=Path(args.dataset) / ".nolo_cache" / "navigator")
+    try:
+        nav = HierarchicalNavigator(args.place_model, stop_threshold=args.stop_threshold,
+                                    feature_cache=Path(args.dataset) / ".nolo_cache" / "navigator", **options)
+    except ValueError as exc:
+        ap.error(str(exc))
     rows = []
     t0 = time.time()
     sim = None

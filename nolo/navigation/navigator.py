@@ -82,6 +82,10 @@ class NavigatorConfig:
     is the place model's call in all three."""
     goal_temperature: float = 0.05
     """Cosine gap to the best node that divides a node's feature score by e ("features", "blend")."""
+    view_match: str = "place"
+    """How a view is matched to the nodes for localisation, as `goal_match`: "place" (P(at most
+    `localiser.match_steps` steps apart)), "features" (exp of the centred-feature cosine gap
+    to the best node over `goal_temperature`) or "blend" (their product)."""
     localiser: LocaliserConfig = field(default_factory=LocaliserConfig)
     """How the robot is placed on the map (nolo.navigation.localisation)."""
     correct_drift: bool = True
@@ -150,8 +154,9 @@ class HierarchicalNavigator:
                 setattr(cfg, k, type(getattr(cfg, k))(v))
             else:
                 raise ValueError(f"unknown navigator option {k!r}")
-        if cfg.goal_match not in ("place", "features", "blend"):
-            raise ValueError(f"goal_match must be place, features or blend, got {cfg.goal_match!r}")
+        for name in ("goal_match", "view_match"):
+            if getattr(cfg, name) not in ("place", "features", "blend"):
+                raise ValueError(f"{name} must be place, features or blend, got {getattr(cfg, name)!r}")
         self.cfg = cfg
         if num_threads:
             torch.set_num_threads(int(num_threads))
@@ -447,14 +452,15 @@ class HierarchicalNavigator:
             raise ValueError("call reset(context_frames, goal_image) before act()")
         frame = np.asarray(observation)
         blocked = self._blocked(frame)
-        e_obs = self._embed(self._features(frame))[0]
+        feats = self._features(frame)
+        e_obs = self._embed(feats)[0]
         if self.last_action is not None:
             if self.localiser is not None:
                 self.localiser.move(self.last_action, blocked)
             self._dead_reckon(self.last_action, blocked)
         self.recent = (self.recent + [self.own_xy])[-self.cfg.stall_window:]
         if self.localiser is not None:
-            match = self.model.pair(e_obs, self.map["emb"]).within(self.cfg.localiser.match_steps).numpy()
+            match = self._view_match(feats[0], e_obs)
             self.localiser.observe(match)
             self._track(*self.localiser.estimate())
         to_goal = self.model.pair(e_obs, self.goal_embedding)
@@ -466,6 +472,16 @@ class HierarchicalNavigator:
         self.trace.append(step)
         self.last_action = int(action)
         return int(action)
+
+    def _view_match(self, feats: torch.Tensor, e_obs: torch.Tensor) -> np.ndarray:
+        """Per node: how well the view matches it (`view_match`), for the particles."""
+        mode = self.cfg.view_match
+        place = None if mode == "features" else self.model.pair(e_obs, self.map["emb"]).within(self.cfg.localiser.match_steps).numpy()
+        if mode == "place":
+            return place
+        cos = (self.map["unit"] @ torch.nn.functional.normalize(feats - self.map["mean"], dim=0)).numpy()
+        near_best = np.exp((cos - cos.max()) / self.cfg.goal_temperature)
+        return near_best if mode == "features" else place * near_best
 
     def executed(self, action: int) -> None:
         """Say which action was really executed after the last act() (a replay, or a robot that
