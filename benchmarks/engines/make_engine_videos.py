@@ -341,6 +341,10 @@ def doom_rollout(spec: Spec, rng: np.random.Generator, seed: int | None = None):
         g.add_game_args("-nomonsters")
     else:
         g.load_config(os.path.join(vzd.scenarios_path, f"{spec.env}.cfg"))
+    import tempfile
+
+    # ViZDoom writes its settings file into the working directory unless told where
+    g.set_doom_config_path(os.path.join(tempfile.gettempdir(), "nolo_vizdoom.ini"))
     g.set_window_visible(False)
     g.set_screen_resolution(vzd.ScreenResolution.RES_320X240)
     g.set_screen_format(vzd.ScreenFormat.RGB24)

@@ -1,0 +1,131 @@
+"""The labeler on videos nolo did not render: one short video per engine family, made here.
+
+Optional engines (vizdoom, mujoco: ``pip install -e .[engines]``) are skipped when missing.
+"""
+
+from __future__ import annotations
+
+import sys
+import warnings
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+ENGINES = Path(__file__).resolve().parents[1] / "benchmarks" / "engines"
+sys.path.insert(0, str(ENGINES))
+
+from make_engine_videos import FORWARD, LEFT, RIGHT, Spec, consistency, make_video, render  # noqa: E402
+
+
+def _label(frames):
+    from nolo.labeling import label_video
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        return label_video(np.stack(frames))
+
+
+def _accuracy(labels, actions, mask=None):
+    right = labels.actions == np.asarray(actions)
+    return float(right[mask].mean() if mask is not None else right.mean())
+
+
+def test_miniworld_stock_env_wide_lens():
+    pytest.importorskip("miniworld")
+    spec = Spec("t-mw", "miniworld", 64, 2, 80, "FourRooms", fov=100.0, step=0.15, turn=20.0)
+    frames, actions, motion, turns, blocked = render(spec)
+    assert len(frames) == len(actions) + 1 == 81
+    motion = np.asarray(motion)
+    acts = np.asarray(actions)
+    # the recorded true motion says what the commanded action did
+    assert np.allclose(np.abs(motion[acts != FORWARD, 2]), 20.0, atol=1e-3)
+    assert np.all(np.abs(motion[acts == FORWARD, 2]) < 1e-6)
+    assert _accuracy(_label(frames), acts) >= 0.9
+
+
+def test_mujoco_maze_with_momentum(tmp_path):
+    pytest.importorskip("mujoco")
+    spec = Spec("t-mj", "mujoco", 64, 3, 60, fov=60.0, step=0.25, turn=30.0, momentum=0.35)
+    try:
+        meta = make_video(spec, tmp_path)
+    except Exception as exc:  # noqa: BLE001 - no headless OpenGL here
+        pytest.skip(f"MuJoCo cannot render offscreen here: {exc}")
+    z = np.load(tmp_path / "t-mj.npz")
+    assert meta["pairs"] == 60 and z["motion"].shape == (60, 3)
+    # momentum: a turn right after a forward move rotates by only 0.65 of its angle (and carries on
+    # forward unless a wall is in the way, then it is not motion-consistent)
+    after = np.flatnonzero((z["actions"][1:] != FORWARD) & (z["actions"][:-1] == FORWARD)) + 1
+    assert len(after) and np.allclose(np.abs(z["motion"][after, 2]), 19.5)
+    moved = z["motion"][after, 0] > 0.05
+    assert moved.any() and not z["consistent"][after][moved].any()
+    assert meta["engine"] == "mujoco" and (tmp_path / "t-mj.mp4").is_file()
+
+
+def test_doom_corridor(tmp_path):
+    pytest.importorskip("vizdoom")
+    spec = Spec("t-doom", "doom", 64, 1, 50, "my_way_home", step=6, turn=30.0)
+    frames, actions, motion, turns, blocked = render(spec)
+    acts, motion = np.asarray(actions), np.asarray(motion)
+    assert len(frames) == len(acts) + 1 and len(acts) >= 40
+    assert set(np.unique(acts)) <= {FORWARD, LEFT, RIGHT}
+    # Doom's turns are exact; its forward moves translate without rotating (and may slide along walls)
+    assert np.allclose(motion[acts == LEFT, 2], 30.0, atol=0.5) and np.allclose(motion[acts == RIGHT, 2], -30.0, atol=0.5)
+    assert np.all(np.abs(motion[acts == FORWARD, 2]) < 0.5)
+    labels = _label(frames)
+    assert labels.info["calibrated"]
+    turns_right = labels.actions[acts != FORWARD] == acts[acts != FORWARD]
+    assert turns_right.mean() >= 0.9  # turns are found; forward moves along walls are the known weak spot
+
+
+def test_consistency_marks_mixed_motion():
+    acts = np.array([FORWARD, FORWARD, LEFT, LEFT, RIGHT])
+    motion = np.array([[0.25, 0, 0], [0.2, 0, 8.0], [0, 0, 30], [0.15, 0, 20], [0, 0, -12]])
+    cons = consistency(acts, motion, np.array([0, 0, 30, 30, -30.0]), 0.25)
+    assert cons.tolist() == [True, False, True, False, False]
+
+
+def test_flicker_does_not_break_labels():
+    pytest.importorskip("miniworld")
+    from camera_effects import flicker
+
+    spec = Spec("t-fl", "miniworld", 64, 7, 60, "ThreeRooms", fov=60.0)
+    frames, actions, *_ = render(spec)
+    flick = flicker(frames, actions, np.random.default_rng(0))
+    assert _accuracy(_label(flick), actions) >= 0.9
+
+
+def test_still_video_calibration_fails_clearly(tmp_path):
+    from nolo.data.video import write_video
+    from nolo.labeling import CalibrationError, CalibrationWarning, label_path, label_video
+
+    rng = np.random.default_rng(0)
+    still = np.repeat(rng.integers(0, 255, (1, 48, 64, 3), dtype=np.uint8), 20, axis=0)
+    with pytest.raises(CalibrationError, match="self-calibration failed"):
+        label_video(still, require_calibration=True)
+    with pytest.warns(CalibrationWarning):
+        labels = label_video(still)
+    assert labels.info["calibrated"] is False and (labels.actions == FORWARD).all()
+    video = tmp_path / "still.mp4"
+    write_video(video, still)
+    with pytest.raises(CalibrationError, match="still.mp4.*self-calibration failed"):
+        label_path(video, progress=False)
+    assert not (tmp_path / "still.labels.json").exists()
+
+
+def test_label_file_keeps_confidence_and_calibration(tmp_path):
+    pytest.importorskip("miniworld")
+    from nolo.data.dataset import read_labels
+    from nolo.data.video import write_video
+    from nolo.labeling import label_video_file
+
+    spec = Spec("t-lf", "miniworld", 64, 2, 80, "FourRooms", fov=100.0, step=0.15, turn=20.0)
+    frames, *_ = render(spec)
+    write_video(tmp_path / "walk.mp4", frames)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        path = label_video_file(tmp_path / "walk.mp4")
+    labels = read_labels(path)
+    assert len(labels.confidence) == 80 and np.all((labels.confidence >= 0) & (labels.confidence <= 1))
+    cal = labels.info["calibration"]
+    assert cal["turn_shift"] > 0 and "temperature" in cal
