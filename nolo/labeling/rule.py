@@ -40,6 +40,11 @@ FORWARD_ZOOMS = (1.0, 1.3, 1.7)
 STATIC_MAD = 0.25
 # Mean grey-level change between two frames below which no exposure correction is made.
 EXPOSURE_TOLERANCE = 1.0
+# A video whose median relative change of mean brightness between moving frames exceeds this
+# has a varying exposure (auto exposure, flicker): its pairs are compared exposure-matched. In a
+# steady video brightness changes mostly with the view (a turn to a darker wall), which is
+# evidence of the motion and is kept.
+EXPOSURE_JITTER = 0.03
 CALIB_SHIFTS = (0.08, 0.8)  # turn shifts searched, fraction of width (30 deg: ~0.2 at 110 deg FOV, ~0.8 at 40)
 CALIB_PAIRS = 60
 # Horizontal fields of view tried for the exact turn model (degrees); a phone's main camera is ~65-75.
@@ -71,6 +76,7 @@ class DenseScorer:
         self.backend = backend
         self._grid: dict[tuple[int, int], tuple[np.ndarray, np.ndarray]] = {}
         self._map_cache: dict[tuple, tuple] = {}
+        self.exposure = False  # match the brightness per hypothesis (set per video by label_pairs)
 
     def grid(self, h: int, w: int):
         if (h, w) not in self._grid:
@@ -111,7 +117,8 @@ class DenseScorer:
                 continue
             # Replicated borders keep the flow from locking onto an artificial black edge.
             bw = cv2.remap(b, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
-            bw = match_exposure(a, bw, valid8)
+            if self.exposure:
+                bw = match_exposure(a, bw, valid8)
             if not refine:  # the same quantities as below without the flow (masked means: fast)
                 res = cv2.mean(cv2.absdiff(bw, a), mask=valid8)[0]
                 out[i] = float(res / (cv2.mean(tex, mask=valid8)[0] + TEXTURE_FLOOR))
@@ -192,7 +199,7 @@ def _mad(a: np.ndarray, b: np.ndarray) -> float:
 
 
 def match_exposure(a: np.ndarray, b: np.ndarray, mask: np.ndarray | None = None) -> np.ndarray:
-    """``b`` with the mean and contrast of ``a`` over ``mask`` (a gain and an offset for the whole frame).
+    """``b`` scaled to the mean brightness of ``a`` over ``mask`` (one gain for the whole frame).
 
     The scorer calls it per hypothesis, on the part of the view both frames share under it: a
     turn that brings a brighter wall into view does not count as an exposure change.
@@ -202,13 +209,13 @@ def match_exposure(a: np.ndarray, b: np.ndarray, mask: np.ndarray | None = None)
     every photometric residual. A change under EXPOSURE_TOLERANCE is left alone (a rendered
     or steady video is compared exactly as before).
     """
-    ma, sa = cv2.meanStdDev(a, mask=mask)
-    mb, sb = cv2.meanStdDev(b, mask=mask)
-    ma, sa, mb, sb = float(ma[0, 0]), float(sa[0, 0]), float(mb[0, 0]), float(sb[0, 0])
-    if sb < 1.0 or (abs(ma - mb) < EXPOSURE_TOLERANCE and abs(sa / sb - 1.0) < 0.02):
+    ma, mb = cv2.mean(a, mask=mask)[0], cv2.mean(b, mask=mask)[0]
+    if mb < 1.0 or abs(ma - mb) < EXPOSURE_TOLERANCE:
         return b
-    g = float(np.clip(sa / sb, 0.5, 2.0))
-    return cv2.convertScaleAbs(b, alpha=g, beta=ma - g * mb)
+    # A gain only (what an exposure change is): matching the contrast as well would stretch the
+    # noise of a blank wall into texture.
+    g = float(np.clip(ma / mb, 0.6, 1.6))
+    return cv2.convertScaleAbs(b, alpha=g)
 
 
 def calibrate_turn_shift(scorer, states: list, e_forward: np.ndarray, width: int) -> dict[str, Any]:
@@ -351,8 +358,10 @@ def turn_errors(scorer, state, turns: list[tuple[str, Any]]) -> tuple[np.ndarray
 
 def static_flags(frames: list[np.ndarray]) -> np.ndarray:
     """(N-1,) bool: adjacent grey frames that are (almost) the same picture (a blocked move)."""
-    return np.array([_mad(frames[t], match_exposure(frames[t], frames[t + 1])) < STATIC_MAD for t in range(len(frames) - 1)],
-                    dtype=bool)
+    # Raw frames, no exposure matching: a turn in front of a blank wall changes little but the
+    # brightness, and must not be called "the same picture" (a flickering blocked move goes to the
+    # hypotheses instead, where forward explains it).
+    return np.array([_mad(frames[t], frames[t + 1]) < STATIC_MAD for t in range(len(frames) - 1)], dtype=bool)
 
 
 def label_pairs(frames: list[np.ndarray], scorer, static_frames: list[np.ndarray] | None = None):
@@ -379,6 +388,11 @@ def label_pairs(frames: list[np.ndarray], scorer, static_frames: list[np.ndarray
             errors[t, 0] = np.nanmin(e) if np.isfinite(e).any() else np.nan
             zoomed[t] = True
 
+    means = np.array([float(f.mean()) for f in small])
+    jitter = np.abs(np.diff(means)) / np.maximum(means[:-1], 1.0)
+    jitter = float(np.median(jitter[~static])) if (~static).any() else 0.0
+    if hasattr(scorer, "exposure"):
+        scorer.exposure = jitter > EXPOSURE_JITTER
     for t in range(n):
         if static[t]:
             continue
@@ -401,6 +415,8 @@ def label_pairs(frames: list[np.ndarray], scorer, static_frames: list[np.ndarray
             add_zooms(t)
     actions, confidence, tau = decide(errors, static)
     calib["temperature"] = round(tau, 4)
+    calib["exposure_jitter"] = round(jitter, 4)
+    calib["exposure_matched"] = bool(getattr(scorer, "exposure", False))
     return actions, confidence, PairDetails(errors=errors, static=static, calibration=calib)
 
 
