@@ -129,3 +129,44 @@ def test_label_file_keeps_confidence_and_calibration(tmp_path):
     assert len(labels.confidence) == 80 and np.all((labels.confidence >= 0) & (labels.confidence <= 1))
     cal = labels.info["calibration"]
     assert cal["turn_shift"] > 0 and "temperature" in cal
+
+
+def test_parallax_fit_tells_rotation_from_translation():
+    from nolo.labeling.rule import hypothesis_map, parallax_fit
+
+    h, w = 36, 48
+    gx, gy = np.meshgrid(np.arange(w, dtype=np.float32), np.arange(h, dtype=np.float32))
+    # a turn: the exact yaw of a pitched pinhole camera, the same for every depth
+    mx, my = hypothesis_map("yaw", (0.3, 0.8, -0.17), gx, gy, w, h)
+    rot = parallax_fit(np.dstack([mx - gx, my - gy]))
+    assert rot["rot"] < 0.3 and abs(rot["shift"] - 0.3 * w) < 1.0
+    # a step forward past things at random depths: radial from the focus of expansion, magnitude
+    # by depth; and a slide sideways past a near wall on the left and far ones on the right
+    rng = np.random.default_rng(0)
+    s = rng.uniform(0.02, 0.3, (h, w)).astype(np.float32)
+    fwd = np.dstack([(gx - 20) * s, (gy - 15) * s])
+    slide = np.dstack([np.where(gx < 20, 12.0, 2.0) * rng.uniform(0.8, 1.2, (h, w)), np.zeros((h, w))])
+    for d in (fwd, slide):
+        r = parallax_fit(d.astype(np.float32))
+        assert r["trans"] < 0.05 and r["rot"] > 0.5, r
+
+
+def test_mujoco_momentum_calibrates_the_full_turn(tmp_path):
+    """Momentum spills 35 % of a 30 degree turn into the next (forward) pair: the calibration must
+    take the turn's rotation mode, not the more frequent 10.5 degree residue."""
+    pytest.importorskip("mujoco")
+    from nolo.labeling import label_video
+
+    spec = Spec("t-mjm", "mujoco", 64, 3, 120, fov=60.0, step=0.25, turn=30.0, momentum=0.35)
+    try:
+        make_video(spec, tmp_path)
+    except Exception as exc:  # noqa: BLE001 - no headless OpenGL here
+        pytest.skip(f"MuJoCo cannot render offscreen here: {exc}")
+    z = np.load(tmp_path / "t-mjm.npz")
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        labels = label_video(tmp_path / "t-mjm.mp4")
+    cal = labels.info["calibration"]
+    # 30 degrees at a 60 degree lens moves the image centre by ~0.45 W; the residue by ~0.16 W
+    assert cal["turn_shift"] > 0.35 and cal["rotation_mode"] > 0.35
+    assert _accuracy(labels, z["actions"]) >= 0.65

@@ -17,7 +17,11 @@ angle and the field of view. It is calibrated per video without labels: the pair
 explained by forward motion are searched over a grid of shifts of both signs, each pair that
 a shift explains clearly better than forward motion votes for |shift| (weighted by how much
 better), and c is the weighted mode. Left and right turns have the same magnitude, so they
-pool into one estimate. Pairs whose frames are (almost) identical are blocked forward moves
+pool into one estimate. Momentum leaves part of each turn in the next pair, so the votes can
+show several modes (fractions of the turn): each voter's whole image motion (its shift plus the
+flow left after it) is fitted with a pure rotation (`parallax_fit`), and the largest mode of the
+rotation-dominated voters is the turn when it holds a fair share of them and the top mode's shift
+explains its voters clearly worse (else it is a texture alias). Pairs whose frames are (almost) identical are blocked forward moves
 and are labelled MOVE_FORWARD with confidence 1.
 """
 
@@ -47,6 +51,15 @@ EXPOSURE_TOLERANCE = 1.0
 EXPOSURE_JITTER = 0.03
 CALIB_SHIFTS = (0.08, 0.8)  # turn shifts searched, fraction of width (30 deg: ~0.2 at 110 deg FOV, ~0.8 at 40)
 CALIB_PAIRS = 60
+# Calibration on the rotation modes (see calibrate_turn_shift): a voter counts when the pure
+# rotation model leaves under ROT_RESIDUAL_MAX px (at 48 px) of its whole image motion unexplained
+# and its turn beats forward by ROT_GAIN_MIN; a mode larger than the top one is the turn when it
+# holds MODE_SHARE of the top mode's weight and the top mode's shift explains its voters at least
+# 1/ALIAS_RATIO times worse (not a repeating texture lining a turn up at a second shift).
+ROT_RESIDUAL_MAX = 0.6
+ROT_GAIN_MIN = 0.6
+ALIAS_RATIO = 0.5
+MODE_SHARE = 0.3
 # Horizontal fields of view tried for the exact turn model (degrees); a phone's main camera is ~65-75.
 YAW_FOVS = (35.0, 50.0, 65.0, 80.0, 95.0, 110.0)
 YAW_PITCHES = (0.0, -10.0, -20.0, -30.0)  # camera pitch (degrees, negative = looking down) tried with them
@@ -77,6 +90,7 @@ class DenseScorer:
         self._grid: dict[tuple[int, int], tuple[np.ndarray, np.ndarray]] = {}
         self._map_cache: dict[tuple, tuple] = {}
         self.exposure = False  # match the brightness per hypothesis (set per video by label_pairs)
+        self.last_flows: list = []  # the flow after each hypothesis of the last errors() call (None: not scored)
 
     def grid(self, h: int, w: int):
         if (h, w) not in self._grid:
@@ -111,6 +125,7 @@ class DenseScorer:
         gx, gy = self.grid(h, w)
         c0, c1 = int(round(w * 0.375)), int(round(w * 0.625))
         out = np.full(len(hyps), np.nan, dtype=np.float64)
+        self.last_flows = [None] * len(hyps)
         for i, (kind, p) in enumerate(hyps):
             mx, my, valid, overlap, valid8 = self._maps(kind, p, h, w)
             if overlap < MIN_OVERLAP:
@@ -131,6 +146,7 @@ class DenseScorer:
             ok &= cv2.remap(valid.astype(np.uint8), fx, fy, cv2.INTER_NEAREST).astype(bool)
             if ok.mean() < MIN_OVERLAP:
                 continue
+            self.last_flows[i] = (f, ok)
             res = np.abs(back.astype(np.float32) - af)[ok]
             ta = tex[ok].mean()
             e = res.mean() / (ta + TEXTURE_FLOOR)
@@ -228,6 +244,7 @@ def calibrate_turn_shift(scorer, states: list, e_forward: np.ndarray, width: int
     votes: dict[int, float] = {}
     voters: list[tuple[int, float, int]] = []  # (pair, gain, grid index voted for)
     signs: dict[int, float] = {}  # +1: the voter's best shift moved content right (a left turn)
+    rot_votes: dict[int, tuple[float, float, float, float]] = {}  # pair: (rotation residual at 48 px, |shift|, gain, residual)
     for i in cand:
         hyps = [("shift", s) for s in grid] + [("shift", -s) for s in grid]
         # Coarse pass without flow: a pure shift already lines up a turn pair near the right c.
@@ -244,6 +261,11 @@ def calibrate_turn_shift(scorer, states: list, e_forward: np.ndarray, width: int
         votes[k % len(grid)] = votes.get(k % len(grid), 0.0) + gain
         voters.append((i, gain, k % len(grid)))
         signs[i] = 1.0 if k < len(grid) else -1.0
+        flow = getattr(scorer, "last_flows", [None])[0]
+        if flow is not None:  # rotation vs translation of the voter's whole image motion
+            a = states[i][0]
+            r = parallax_fit(displacement(*hyps[k], flow[0], a.shape[1], a.shape[0]), flow[1])
+            rot_votes[i] = (r["rot"] * 48.0 / a.shape[1], abs(r["shift"]) / a.shape[1], gain, float(e_k))
     total = float(sum(votes.values()))
     if total < MIN_VOTES:
         return {"turn_shift": None, "votes": total, "voters": len(voters)}
@@ -251,6 +273,32 @@ def calibrate_turn_shift(scorer, states: list, e_forward: np.ndarray, width: int
     weights = np.array([votes.get(j, 0.0) for j in range(len(grid))])
     smooth = np.convolve(weights, [1.0, 1.0, 1.0], mode="same")
     j = int(smooth.argmax())
+    mode_info = {}
+    if rot_votes:
+        # Momentum leaves part of every turn in the next (forward) pair, so the votes show modes at
+        # fractions of the turn; the commanded turn is the largest mode that holds a fair share of
+        # the rotation-dominated votes (a slide along a wall or a repetitive texture spreads its
+        # votes, and its motion is not a rotation, so it builds no such mode).
+        rw = np.zeros(len(grid))
+        vbin = {}
+        for i, (rot, sh, g, _) in rot_votes.items():
+            b = int(round((sh - lo) / step))
+            if rot <= ROT_RESIDUAL_MAX and g >= ROT_GAIN_MIN and 0 <= b < len(grid):
+                rw[b] += g
+                vbin[i] = b
+        rs = np.convolve(rw, [1.0, 1.0, 1.0], mode="same")
+        peaks = [b for b in range(len(grid)) if rs[b] > 0 and rs[b] >= rs[max(b - 1, 0)] and rs[b] >= rs[min(b + 1, len(grid) - 1)]
+                 and rs[b] >= MODE_SHARE * rs.max()]
+        # A larger mode must explain its voters clearly better than the top mode does (either
+        # sign): a texture that repeats across the frame lines a turn up at a second, wrong shift.
+        peaks = [b for b in peaks if b <= j or _beats_top(scorer, states, [i for i, v in vbin.items() if abs(v - b) <= 1],
+                                                          rot_votes, float(grid[j]))]
+        if peaks:
+            jr = max(peaks)
+            mode_info = {"rotation_mode": round(float(grid[jr]), 4), "rotation_votes": round(float(rw.sum()), 3),
+                         "top_mode": round(float(grid[j]), 4)}
+            if jr != j and rs[jr] >= MIN_VOTES / 2:
+                j = jr
     sel = slice(max(j - 1, 0), j + 2)
     c = float((grid[sel] * weights[sel]).sum() / max(weights[sel].sum(), 1e-9))
     # Refine to one pixel on the voters that agree with the mode.
@@ -266,7 +314,7 @@ def calibrate_turn_shift(scorer, states: list, e_forward: np.ndarray, width: int
             acc += np.minimum(e[: len(fine)], e[len(fine):])
         c = float(fine[int(acc.argmin())])
         best_shift = float(acc.min())
-    out = {"turn_shift": round(c, 5), "votes": round(total, 3), "voters": len(voters), "turn_model": "shift"}
+    out = {"turn_shift": round(c, 5), "votes": round(total, 3), "voters": len(voters), "turn_model": "shift", **mode_info}
     if agree:
         # The turn's image motion is not a pure shift: it grows towards the edges by an amount
         # set by the focal length. Pick the focal length (as a field of view) and pitch that
@@ -295,6 +343,16 @@ def calibrate_turn_shift(scorer, states: list, e_forward: np.ndarray, width: int
             out.update(turn_shift=round(best[3], 5), turn_model="yaw", horizontal_fov=float(best[1]),
                        pitch=float(best[2]), focal=round(0.5 / math.tan(math.radians(best[1]) / 2), 5))
     return out
+
+
+def _beats_top(scorer, states: list, pairs: list[int], rot_votes: dict, c_top: float) -> bool:
+    """Whether the voters of a larger rotation mode are explained clearly worse by the top mode's shift."""
+    ratios = []
+    for i in pairs:
+        e = scorer.errors(states[i], [("shift", c_top), ("shift", -c_top)])
+        if np.isfinite(e).any():
+            ratios.append(rot_votes[i][3] / max(float(np.nanmin(e)), 1e-6))
+    return bool(ratios) and float(np.median(ratios)) < ALIAS_RATIO
 
 
 def _fit_centre_shift(scorer, states: list, pairs: list[int], signs: dict[int, float], c: float, fr: float,
@@ -450,3 +508,50 @@ def decide(errors: np.ndarray, static: np.ndarray) -> tuple[np.ndarray, np.ndarr
     unknown = ~static & ~np.isfinite(best)
     confidence[unknown] = 1.0 / 3.0
     return actions, np.clip(confidence, 0.0, 1.0), tau
+
+
+# --- Rotation versus translation (parallax) ------------------------------------------------------
+
+
+def displacement(kind: str, p, f: np.ndarray, w: int, h: int) -> np.ndarray:
+    """The whole image motion (H, W, 2) of a pair from a hypothesis and the flow left after its
+    pre-warp: a point x of the first frame lies at map(x + f(x)) in the second."""
+    gx, gy = np.meshgrid(np.arange(w, dtype=np.float32), np.arange(h, dtype=np.float32))
+    mx, my = hypothesis_map(kind, p, gx + f[..., 0], gy + f[..., 1], w, h)
+    return np.dstack([mx - gx, my - gy])
+
+
+def parallax_fit(d: np.ndarray, ok: np.ndarray | None = None) -> dict[str, float]:
+    """Fit a pair's image motion ``d`` (H, W, 2, pixels) with a pure rotation and a pure translation.
+
+    Rotation (no parallax: the same for every depth): pinhole rotation flow to third order,
+    u = a0 + a1 x + a2 x^2 + a3 x^3 + a4 xy + a5 y, v = b0 + b1 y^2 + b2 xy + b3 x + b4 x^2 y
+    (x, y: centred, in widths; a forward step's v = s(p) y stays outside it).
+    Translation (parallax): every point moves along the line from the focus of expansion e
+    (homogeneous, so a sideways slide is e at infinity) by a free, depth-dependent amount; its
+    residual is the motion across those lines. Returns the robust (median) residual of each in
+    pixels, the rotation's centre shift ``shift`` (pixels, + = content moves right) and the
+    median motion ``mag``.
+    """
+    h, w = d.shape[:2]
+    y, x = np.mgrid[0:h, 0:w].astype(np.float32)
+    x = (x - (w - 1) / 2) / w
+    y = (y - (h - 1) / 2) / w
+    m = np.ones((h, w), bool) if ok is None else ok
+    m = m & np.isfinite(d).all(axis=2)
+    if m.sum() < 12:
+        return {"rot": float("nan"), "trans": float("nan"), "shift": float("nan"), "mag": float("nan")}
+    x, y, u, v = x[m], y[m], d[..., 0][m], d[..., 1][m]
+    one = np.ones_like(x)
+    au = np.stack([one, x, x * x, x * x * x, x * y, y], 1)
+    av = np.stack([one, y * y, x * y, x, x * x * y], 1)
+    cu = np.linalg.lstsq(au, u, rcond=None)[0]
+    cv = np.linalg.lstsq(av, v, rcond=None)[0]
+    rot = float(np.median(np.hypot(u - au @ cu, v - av @ cv)))
+    # (p - e) x d = 0 for e = (ex, ey, ez) homogeneous: ez (x v - y u) - ex v + ey u = 0.
+    a = np.stack([x * v - y * u, -v, u], 1)
+    e = np.linalg.svd(a, full_matrices=False)[2][-1]
+    dx, dy = x * e[0] - e[1], y * e[0] - e[2]
+    n = np.hypot(dx, dy) + 1e-9
+    trans = float(np.median(np.abs(dx * v - dy * u) / n))
+    return {"rot": rot, "trans": trans, "shift": float(cu[0]), "mag": float(np.median(np.hypot(u, v)))}
