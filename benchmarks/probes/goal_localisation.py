@@ -21,7 +21,7 @@ view the model puts fewest steps from the goal view, the navigator's best goal n
 For a place model it also scores "goal not in this video": each scene's goals are scored
 against the video of the next scene of the split in another house as well (their objects
 are not in it), and
-the navigator's rule (best score below `--absent`, NavigatorConfig.goal_absent by default)
+the navigator's rule (the place model's best score below `--absent`, whatever `--goal-match`, NavigatorConfig.goal_absent by default)
 is scored as a detector of foreign goals: precision, recall, and how often it wrongly
 rejects a goal of the scene's own video.
 """
@@ -56,10 +56,12 @@ class PlaceMatcher:
         """(goals, nodes) P(goal view within goal_steps of the node's view), and each node's frame."""
         lab = scene.labels(self.labels)
         m = self.nav.prepare(scene.frames(), lab.actions, lab.static)
-        out = []
+        out, present = [], []
         for image in images:
             self.nav.locate_goal(image)
             out.append(self.nav.goal_scores)
+            present.append(self.nav.goal_present)  # the navigator's "is the goal in this video" score
+        self.present = np.asarray(present)
         return np.stack(out), m["graph"].frames
 
 
@@ -84,9 +86,10 @@ def score_scene(scene, descriptors: dict, places: dict, foreign=None) -> dict[st
     for name, matcher in places.items():
         s, node_frames = matcher.scores(scene, images)
         out[name] = judge(node_frames[s.argmax(1)])
-        out[f"{name}/own"] = s.max(1)
+        out[f"{name}/own"] = matcher.present
         if foreign is not None:
-            out[f"{name}/foreign"] = matcher.scores(foreign, images)[0].max(1)
+            matcher.scores(foreign, images)
+            out[f"{name}/foreign"] = matcher.present
     return out
 
 
