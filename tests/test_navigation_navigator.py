@@ -107,8 +107,9 @@ def test_navigator_reaches_a_goal_out_of_sight_of_the_start(sim, nav_rooms_spec,
     for ep in far[:8]:
         results.append(run_episode(sim, nav, scene, ep, scene.frames(), labels.actions, RunConfig(max_steps=300)))
         modes |= {t["mode"] for t in nav.trace}
-    # measured over 4 seeds of this fixture's place model: 3-5 of the 8 reached (2 asked, for other CPUs' rounding)
-    assert sum(r["success"] for r in results) >= 2, [(r["success"], r["tl"]) for r in results]
+    # measured over 4 seeds of this fixture's place model: 5-7 of the 8 reached (3-5 with
+    # goal_match=place, view_match=place); 3 asked, for other CPUs' rounding
+    assert sum(r["success"] for r in results) >= 3, [(r["success"], r["tl"]) for r in results]
     assert "navigate" in modes  # it followed the map, not only its eyes
 
 

@@ -75,17 +75,19 @@ class NavigatorConfig:
     """Goal nodes: every node scoring at least this share of the best score ..."""
     max_goal_nodes: int = 12
     """... at most this many of them."""
-    goal_match: str = "place"
+    goal_match: str = "features"
     """How nodes are ranked for the goal: "place" (the place model's P(goal view within
     `goal_steps`)), "features" (cosine of the frozen features centred on the video's mean,
     the topological baseline's match) or "blend" (their product). "Goal not in this video"
-    is the place model's call in all three."""
+    is the place model's call in all three. "features" finds the goal's success region for
+    39.8 % of the unseen-room goals against 28.5 % for "place" (docs/results.md)."""
     goal_temperature: float = 0.05
     """Cosine gap to the best node that divides a node's feature score by e ("features", "blend")."""
-    view_match: str = "place"
+    view_match: str = "blend"
     """How a view is matched to the nodes for localisation, as `goal_match`: "place" (P(at most
     `localiser.match_steps` steps apart)), "features" (exp of the centred-feature cosine gap
-    to the best node over `goal_temperature`) or "blend" (their product)."""
+    to the best node over `goal_temperature`) or "blend" (their product; localised at the
+    right node on 32.2 % of closed-loop steps against 21.3 % for "place")."""
     localiser: LocaliserConfig = field(default_factory=LocaliserConfig)
     """How the robot is placed on the map (nolo.navigation.localisation)."""
     correct_drift: bool = True
