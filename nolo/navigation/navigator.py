@@ -45,7 +45,7 @@ from __future__ import annotations
 
 import math
 import os
-from collections import OrderedDict
+from collections import OrderedDict, deque
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -306,9 +306,7 @@ class HierarchicalNavigator:
         self.goal_embedding = e_goal
         score = place
         if self.cfg.goal_match in ("features", "blend"):
-            g = torch.nn.functional.normalize(self.goal_features[0] - self.map["mean"], dim=0)
-            cos = (self.map["unit"] @ g).numpy()
-            near_best = np.exp((cos - cos.max()) / self.cfg.goal_temperature)
+            near_best = self._feature_match(self.goal_features[0])
             score = near_best if self.cfg.goal_match == "features" else place * near_best
         order = np.argsort(-score)
         best = float(score[order[0]])
@@ -361,7 +359,7 @@ class HierarchicalNavigator:
         self.look_around = 0
         self.own_xy = (0.0, 0.0)  # the robot's own odometry, map-free: what the progress check reads
         self.own_heading = 0.0
-        self.recent: list[tuple[float, float]] = []
+        self.recent: deque[tuple[float, float]] = deque(maxlen=self.cfg.stall_window)
         self.escape = 0
         self.trace: list[dict] = []  # per step: pose estimate, node, waypoint, mode (for pictures and probes)
 
@@ -395,7 +393,8 @@ class HierarchicalNavigator:
         return blocked
 
     def _dead_reckon(self, action: int, blocked: bool) -> None:
-        """Carry the pose estimate by the robot's own move (exact steps and turns)."""
+        """Carry the robot's own map-free odometry (the progress check's) and the pose estimate
+        by its own move (exact steps and turns)."""
         if action == Action.MOVE_FORWARD and not blocked:
             self.own_xy = (self.own_xy[0] + math.cos(self.own_heading), self.own_xy[1] + math.sin(self.own_heading))
         elif action in (Action.TURN_LEFT, Action.TURN_RIGHT):
@@ -460,7 +459,7 @@ class HierarchicalNavigator:
             if self.localiser is not None:
                 self.localiser.move(self.last_action, blocked)
             self._dead_reckon(self.last_action, blocked)
-        self.recent = (self.recent + [self.own_xy])[-self.cfg.stall_window:]
+        self.recent.append(self.own_xy)
         if self.localiser is not None:
             match = self._view_match(feats[0], e_obs)
             self.localiser.observe(match)
@@ -475,15 +474,19 @@ class HierarchicalNavigator:
         self.last_action = int(action)
         return int(action)
 
+    def _feature_match(self, feats: torch.Tensor) -> np.ndarray:
+        """Per node: exp(-(best cosine - its cosine) / goal_temperature) of the frozen features
+        centred on the video's mean; 1 at the most similar node."""
+        cos = (self.map["unit"] @ torch.nn.functional.normalize(feats - self.map["mean"], dim=0)).numpy()
+        return np.exp((cos - cos.max()) / self.cfg.goal_temperature)
+
     def _view_match(self, feats: torch.Tensor, e_obs: torch.Tensor) -> np.ndarray:
         """Per node: how well the view matches it (`view_match`), for the particles."""
         mode = self.cfg.view_match
-        place = None if mode == "features" else self.model.pair(e_obs, self.map["emb"]).within(self.cfg.localiser.match_steps).numpy()
-        if mode == "place":
-            return place
-        cos = (self.map["unit"] @ torch.nn.functional.normalize(feats - self.map["mean"], dim=0)).numpy()
-        near_best = np.exp((cos - cos.max()) / self.cfg.goal_temperature)
-        return near_best if mode == "features" else place * near_best
+        if mode == "features":
+            return self._feature_match(feats)
+        place = self.model.pair(e_obs, self.map["emb"]).within(self.cfg.localiser.match_steps).numpy()
+        return place if mode == "place" else place * self._feature_match(feats)
 
     def executed(self, action: int) -> None:
         """Say which action was really executed after the last act() (a replay, or a robot that
@@ -497,7 +500,8 @@ class HierarchicalNavigator:
         if p_stop >= cfg.stop_threshold:
             return int(Action.STOP), "stop"
         if self.escape == 0 and len(self.recent) >= cfg.stall_window and math.dist(self.recent[0], self.recent[-1]) < cfg.stall_distance:
-            self.escape, self.recent = cfg.escape_steps, []
+            self.escape = cfg.escape_steps
+            self.recent.clear()
             self.pose, self.look_around, self.detour = None, 12, 0  # placed again from fresh views after the escape
         if self.escape > 0:
             self.escape -= 1
