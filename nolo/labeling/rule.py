@@ -390,30 +390,6 @@ def turn_hypotheses(calib: dict[str, Any]) -> list[tuple[str, Any]]:
     return [("shift", c), ("shift", -c)]
 
 
-# Turn magnitudes tried per pair, relative to the calibrated turn: partial turns (a move that
-# starts or ends within the frame interval, momentum, a turn of another angle) and a calibration
-# a little off. Searched on the warp alone (cheap); only the best of each sign is scored with flow.
-TURN_SCALES = (1.0,)
-
-
-def scaled_turn(h: tuple[str, Any], k: float) -> tuple[str, Any]:
-    kind, p = h
-    if kind == "yaw":
-        return kind, (p[0] * k, *p[1:])
-    return kind, p * k
-
-
-def turn_errors(scorer, state, turns: list[tuple[str, Any]]) -> tuple[np.ndarray, np.ndarray]:
-    """Residuals of the best left and right turn over TURN_SCALES, and the scale each chose."""
-    hyps = [scaled_turn(h, k) for h in turns for k in TURN_SCALES]
-    n = len(TURN_SCALES)
-    coarse = scorer.errors(state, hyps, refine=False)
-    coarse = np.where(np.isfinite(coarse), coarse, np.inf)
-    pick = [int(coarse[:n].argmin()), n + int(coarse[n:].argmin())]
-    e = scorer.errors(state, [hyps[k] for k in pick])
-    return e, np.array([TURN_SCALES[pick[0]], TURN_SCALES[pick[1] - n]])
-
-
 def static_flags(frames: list[np.ndarray]) -> np.ndarray:
     """(N-1,) bool: adjacent grey frames that are (almost) the same picture (a blocked move)."""
     # Raw frames, no exposure matching: a turn in front of a blank wall changes little but the
@@ -437,7 +413,6 @@ def label_pairs(frames: list[np.ndarray], scorer, static_frames: list[np.ndarray
     near = [("zoom", FORWARD_ZOOMS[0])]
     far = [("zoom", z) for z in FORWARD_ZOOMS[1:]]
     zoomed = np.zeros(n, dtype=bool)
-    scales = np.ones((n, 2))
 
     def add_zooms(t: int) -> None:
         # The stronger zooms only matter where forward motion is not already the best explanation.
@@ -468,7 +443,7 @@ def label_pairs(frames: list[np.ndarray], scorer, static_frames: list[np.ndarray
         if static[t]:
             continue
         if turns is not None:
-            errors[t, 1:], scales[t] = turn_errors(scorer, states[t], turns)
+            errors[t, 1:] = scorer.errors(states[t], turns)
         if not np.isfinite(errors[t, 0]) or np.nanmin(errors[t]) < errors[t, 0]:
             add_zooms(t)
     actions, confidence, tau = decide(errors, static)
