@@ -88,6 +88,8 @@ def test_goal_not_in_video_for_a_goal_of_another_scene(place_model, two_room_dat
     assert by_features.goal_scores[by_features.goal_nodes[0]] == pytest.approx(1.0)  # the best cosine scores 1
     with pytest.raises(ValueError, match="goal_match"):
         HierarchicalNavigator(place_model[0], goal_match="nearest")
+    with pytest.raises(ValueError, match="stall_window"):
+        HierarchicalNavigator(place_model[0], stall_window=0)
 
 
 def test_navigator_reaches_a_goal_out_of_sight_of_the_start(sim, nav_rooms_spec, place_model, two_room_data):

@@ -159,6 +159,9 @@ class HierarchicalNavigator:
         for name in ("goal_match", "view_match"):
             if getattr(cfg, name) not in ("place", "features", "blend"):
                 raise ValueError(f"{name} must be place, features or blend, got {getattr(cfg, name)!r}")
+        if cfg.stall_window < 2 or cfg.escape_steps < 0 or cfg.goal_temperature <= 0:
+            raise ValueError(f"need stall_window >= 2, escape_steps >= 0 and goal_temperature > 0, got "
+                             f"{cfg.stall_window}, {cfg.escape_steps}, {cfg.goal_temperature}")
         self.cfg = cfg
         if num_threads:
             torch.set_num_threads(int(num_threads))
