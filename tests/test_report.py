@@ -1,5 +1,5 @@
 """evaluate() end to end on a tiny collected dataset (random x 2 seeds, topological, a tiny
-trained NOLO run) and the results folder it writes: tables, JSON, charts, maps, index.html."""
+trained NOLO run) and the results folder it writes: tables, JSON, charts, maps, videos, index.html."""
 
 import csv
 import json
@@ -114,7 +114,7 @@ class _Refs(HTMLParser):
         self.tables += tag == "table"
         self.wrapped += tag == "table" and self._last == ("div", "table-wrap")
         self._last = (tag, a.get("class"))
-        if tag in ("img", "a") and (a.get("src") or a.get("href")):
+        if tag in ("img", "a", "video") and (a.get("src") or a.get("href")):
             self.refs.append(a.get("src") or a.get("href"))
 
 
@@ -127,8 +127,58 @@ def test_index_html_links_everything(evaluated):
     # a table wider than the page scrolls inside its own box
     assert p.wrapped == p.tables and ".table-wrap{max-width:100%;overflow-x:auto" in page
     assert len([r for r in p.refs if r.endswith(".png")]) == 2 * (2 + 4)
+    assert len([r for r in p.refs if r.endswith(".mp4")]) == 2  # one video per setting (the default)
     for ref in p.refs:
         assert (out / ref).is_file(), ref
+
+
+def test_sample_episode_video_shows_the_view_beside_the_map(evaluated, sim):
+    import cv2
+
+    from nolo.data.video import read_video
+    from nolo.evaluation.report import CAPTION_HEIGHT, VIDEO_HEIGHT, sample_episodes
+    from nolo.simulator.protocol import Pose
+    from nolo.simulator.scenes import scene_from_id
+    from nolo.simulator.topdown import map_image
+
+    _, out, _ = evaluated
+    recs = read_results(out / "results.jsonl")
+    for protocol in ("random", "trajectory"):
+        rec = sample_episodes([r for r in recs if r["protocol"] == protocol], 1)[0]  # the one with a video
+        video = out / f"{protocol}-visible-{STEPS}" / "videos" / f"{rec['episode_id']}__{rec['method']}-s{rec['seed']}.mp4"
+        assert sorted(video.parent.iterdir()) == [video]
+        frames = read_video(video)
+        spec = scene_from_id(rec["scene_id"])
+        # one frame per pose: the view (VIDEO_HEIGHT square) and the map side by side, the caption below
+        assert frames.shape == (len(rec["path"]), VIDEO_HEIGHT + CAPTION_HEIGHT,
+                                VIDEO_HEIGHT + map_image(spec).rgb.shape[1], 3)
+        sim.load_scene(spec)
+        for k in (0, -1):  # the views are what the simulator (the dataset's settings: 96 px) shows at the pose
+            view = cv2.resize(sim.reset(Pose(*rec["path"][k])).frame, (VIDEO_HEIGHT,) * 2, interpolation=cv2.INTER_LINEAR)
+            assert np.abs(frames[k, :VIDEO_HEIGHT, :VIDEO_HEIGHT].astype(int) - view).mean() < 4
+
+
+def test_long_episodes_are_shown_at_evenly_spaced_poses():
+    from nolo.evaluation.report import VIDEO_MAX_FRAMES, _frame_indices
+
+    assert list(_frame_indices(5)) == [0, 1, 2, 3, 4]
+    shown = _frame_indices(3 * VIDEO_MAX_FRAMES)
+    assert len(shown) == VIDEO_MAX_FRAMES and shown[0] == 0 and shown[-1] == 3 * VIDEO_MAX_FRAMES - 1
+
+
+def test_a_video_that_cannot_be_encoded_is_left_out_with_a_warning(evaluated, tmp_path, monkeypatch):
+    import av
+
+    import nolo.data.video
+
+    def no_encoder(*args, **kwargs):
+        raise av.codec.codec.UnknownCodecError("libx264")
+
+    monkeypatch.setattr(nolo.data.video, "write_video", no_encoder)
+    root, out, _ = evaluated
+    with pytest.warns(UserWarning, match="cannot encode H.264"):
+        index = write_report(read_results(out / "results.jsonl"), tmp_path, dataset_root=root, maps=0)
+    assert not list(tmp_path.glob("*/videos/*.mp4")) and "<video" not in index.read_text()
 
 
 def test_report_refuses_empty_or_foreign_records(tmp_path):

@@ -59,6 +59,24 @@ def test_frames_are_deterministic(sim):
     assert not np.array_equal(a[0], a[2])
 
 
+def test_two_simulators_in_one_process_each_show_their_own_scene(sim):
+    """Their GL contexts share MiniWorld's display list of the static scene (the report renders
+    its videos with a second simulator beside an evaluation's): neither may draw the other's rooms."""
+    from nolo.simulator.miniworld_backend import MiniWorldSimulator
+
+    sim.load_scene(generate_scene("apartments", 2, 3))
+    pose = sim.nav.sample_pose(np.random.default_rng(1))
+    mine = sim.reset(pose).frame
+    other = MiniWorldSimulator(SimulatorConfig(resolution=96))
+    try:
+        other.load_scene(generate_scene("apartments", 5, 1))
+        theirs = other.reset(pose).frame
+        assert np.array_equal(sim.reset(pose).frame, mine)
+        assert np.array_equal(other.reset(pose).frame, theirs) and not np.array_equal(mine, theirs)
+    finally:
+        other.close()
+
+
 def test_visibility_respects_occlusion(sim):
     # a box in room B seen from room A through the shared wall (no door): not visible
     spec = make_spec([room(0, 4, 0, 4), room(4, 8, 0, 4)], objects=[box(0, 6.0, 2.0)])

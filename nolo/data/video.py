@@ -15,8 +15,10 @@ class VideoError(ValueError):
     """A video file that cannot be read or written."""
 
 
-def write_video(path: str | os.PathLike, frames: Iterable[np.ndarray], fps: int = 30, crf: int = 20) -> int:
-    """Encode RGB uint8 frames (H, W, 3) to an H.264 MP4; returns the number of frames.
+def write_video(path: str | os.PathLike, frames: Iterable[np.ndarray], fps: int = 30, crf: int = 20,
+                preset: str = "veryfast") -> int:
+    """Encode RGB uint8 frames (H, W, 3) to an H.264 MP4; returns the number of frames. `crf` and
+    `preset` are x264's quality and speed settings (a faster preset makes a larger file).
 
     The file appears under its final name only once it is complete (written beside it, then
     renamed), so an interrupted write never leaves a truncated video behind.
@@ -41,7 +43,7 @@ def write_video(path: str | os.PathLike, frames: Iterable[np.ndarray], fps: int 
                 # one encoder thread: x264's frame threads make the output depend on timing, and
                 # collection already runs one process per core
                 stream.thread_count = 1
-                stream.options = {"crf": str(crf), "preset": "veryfast", "x264-params": "threads=1:lookahead-threads=1"}
+                stream.options = {"crf": str(crf), "preset": preset, "x264-params": "threads=1:lookahead-threads=1"}
                 size = (h, w)
             elif frame.shape[:2] != size:
                 raise VideoError(f"frame {count} has size {frame.shape[1]}x{frame.shape[0]}, expected {size[1]}x{size[0]}")

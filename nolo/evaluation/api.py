@@ -71,6 +71,7 @@ def evaluate(
     max_episodes: int | None = None,
     chunk_size: int | None = None,
     maps: int = 6,
+    videos: int = 1,
     show_progress: bool = True,
     sim=None,
 ) -> dict[str, Any]:
@@ -84,6 +85,7 @@ def evaluate(
     Everything is checked before the results folder is made (nolo/validation.py): a name given
     twice names seeds of one method, and a results folder holding another method under one of
     these names is refused; the report shows only the (method, seed) pairs of this call.
+    maps, videos: sample episodes drawn on the floor plan, and shown as a video, per setting.
     Returns {"results": path, "index": path, "episodes": n, "scenes": [...]}.
     """
     from nolo.validation import check_evaluation, check_int, check_output_dir, method_seeds
@@ -91,6 +93,8 @@ def evaluate(
     check_int("max_steps", max_steps, 1)
     check_int("max_episodes", max_episodes, 1)
     check_int("workers", workers, 1)
+    check_int("maps", maps, 0)
+    check_int("videos", videos, 0)
     check_output_dir(out_dir, "results folder")
     methods = normalise_methods(methods)
     if protocol == "both":
@@ -113,7 +117,7 @@ def evaluate(
     records = [r for r in read_results(results)
                if (r["method"], int(r["seed"])) in runs and r["scene_id"] in scenes and r["protocol"] in protocols
                and r["success_mode"] == success and int(r["max_steps"]) == int(max_steps)]
-    index = write_report(records, out_dir, dataset_root=dataset_root, maps=maps)
+    index = write_report(records, out_dir, dataset_root=dataset_root, maps=maps, videos=videos)
     # what this report was made from, beside it
     write_json(out_dir / "evaluation.json", {
         "dataset_root": str(dataset_root), "methods": normalise_methods(methods), "scenes": scenes,

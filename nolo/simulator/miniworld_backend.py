@@ -72,6 +72,16 @@ def _fast_texture_load(cls, tex_path):
 
 Texture.load = classmethod(_fast_texture_load)
 
+# MiniWorld compiles a scene's static geometry into display list 1 (at every reset), and the GL
+# contexts of all simulators in a process share their display lists: id of the simulator whose
+# scene is in it now
+_static_list_owner: int | None = None
+
+
+def _hold_static_list(sim) -> None:
+    global _static_list_owner
+    _static_list_owner = id(sim)
+
 
 def _register_texture(name: str) -> str:
     """Make a texture name loadable by MiniWorld's Texture.get (some shipped files lack the _1 suffix)."""
@@ -225,6 +235,7 @@ class MiniWorldSimulator:
         self._samples_per_pixel: int | None = None
         self._target_lists: list[int] = []
         self._last_collision = False
+        _hold_static_list(self)  # MiniWorldEnv.__init__ compiled its placeholder room into list 1
 
     # --- scene
     def load_scene(self, spec: SceneSpec) -> None:
@@ -245,6 +256,7 @@ class MiniWorldSimulator:
             gl.glNewList(list_id, gl.GL_COMPILE)
             ent.render()
             gl.glEndList()
+        _hold_static_list(self)  # the reset above compiled this scene into list 1
         self.nav = NavigationGrid(spec, self.config.agent_radius, self.config.success_distance)
         # (x, z, half extent) of each target, for the view-cone cull
         self._target_xz = np.array(
@@ -328,6 +340,7 @@ class MiniWorldSimulator:
     def render_top_view(self, size: int = 512) -> np.ndarray:
         """MiniWorld's own orthographic top view (the floor plan renderer in topdown.py draws on it)."""
         fb = FrameBuffer(size, size, 1)
+        self._claim_static_list()
         return self._env.render_top_view(fb, render_agent=False)
 
     def close(self) -> None:
@@ -340,6 +353,14 @@ class MiniWorldSimulator:
     def _require_scene(self):
         if self.spec is None:
             raise RuntimeError("no scene loaded: call load_scene(spec) first")
+
+    def _claim_static_list(self) -> None:
+        """Compile this scene into display list 1 again when another simulator of the process
+        has put its own scene there since (the frame would show that scene's rooms otherwise)."""
+        if _static_list_owner != id(self):
+            self._env.shadow_window.switch_to()
+            self._env._render_static()
+            _hold_static_list(self)
 
     def _maybe_in_view(self) -> np.ndarray:
         """Targets that may be inside the horizontal field of view; the others cannot be visible.
@@ -360,6 +381,7 @@ class MiniWorldSimulator:
     def _render_with_visibility(self) -> tuple[np.ndarray, np.ndarray]:
         env = self._env
         fb = env.obs_fb
+        self._claim_static_list()
         env.shadow_window.switch_to()
         fb.bind()
         if self._samples_per_pixel is None:

@@ -94,6 +94,50 @@ def draw_map(
     return ax
 
 
+@dataclass
+class MapImage:
+    """A floor plan drawn once to pixels, and where floor points land on them: a video draws
+    each frame's path on a copy instead of drawing the whole figure again."""
+
+    rgb: np.ndarray
+    """(H, W, 3) uint8, H and W even (H.264 frames)."""
+    affine: np.ndarray
+    """(2, 3): (column, row) = affine @ (x, z, 1)."""
+
+    def to_pixels(self, points: np.ndarray) -> np.ndarray:
+        """(N, 2) float (column, row) of (N, 2+) floor points x, z in metres."""
+        pts = np.asarray(points, dtype=float)[:, :2]
+        return pts @ self.affine[:, :2].T + self.affine[:, 2]
+
+
+def map_image(spec: SceneSpec, paths: list[MapPath] = (), height: int = 360, dpi: int = 100, **kwargs) -> MapImage:
+    """Draw the map `height` pixels tall (as wide as the floor plan's shape asks, within 0.75 to
+    2 heights) and read from the drawn axes where the floor's points are on it."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    min_x, max_x, min_z, max_z = spec.bounds
+    tall = height / dpi
+    wide = min(max(tall * (max_x - min_x + 1) / (max_z - min_z + 1), 0.75 * tall), 2 * tall)
+    fig, ax = plt.subplots(figsize=(wide, tall), dpi=dpi)
+    try:
+        draw_map(spec, paths, ax=ax, **kwargs)
+        fig.tight_layout()
+        fig.canvas.draw()  # settles the layout and the equal aspect: the transform below is final
+        rgb = np.asarray(fig.canvas.buffer_rgba())[..., :3]
+        # display coordinates count pixels up from the bottom; image rows count down from the top
+        origin, unit_x, unit_z = ax.transData.transform([(0.0, 0.0), (1.0, 0.0), (0.0, 1.0)])
+    finally:
+        plt.close(fig)
+    flip = np.array([1.0, -1.0])
+    affine = np.column_stack([(unit_x - origin) * flip, (unit_z - origin) * flip,
+                              (origin * flip) + (0.0, rgb.shape[0])])
+    even = rgb[: rgb.shape[0] // 2 * 2, : rgb.shape[1] // 2 * 2]
+    return MapImage(np.ascontiguousarray(even), affine)
+
+
 def save_map(spec: SceneSpec, path: str | os.PathLike, paths: list[MapPath] = (), **kwargs) -> None:
     """Draw the map and write it as a PNG."""
     import matplotlib.pyplot as plt
