@@ -63,13 +63,13 @@ def test_bundle_round_trip(run, tmp_path, name):
 def test_embedded_encoder_weights_travel_with_the_bundle(run, tmp_path):
     from safetensors.torch import save_file
 
-    from nolo.model.encoders import build_goal_encoder
+    from nolo.model.encoders import build_encoder
 
     root, run_dir = run
     frames = Dataset(root).scenes()[0].frames()
     moved = tmp_path / "run"
     shutil.copytree(run_dir, moved)
-    sd = {k: v * 1.1 for k, v in build_goal_encoder("random").backbone.state_dict().items()}
+    sd = {k: v * 1.1 for k, v in build_encoder("random").backbone.state_dict().items()}
     weights = tmp_path / "goal_enc.safetensors"
     save_file(sd, str(weights))
     cfg = json.loads((moved / "config.json").read_text())

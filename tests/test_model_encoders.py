@@ -80,6 +80,36 @@ def test_goal_encoder_is_frozen():
     assert not enc.training and not any(p.requires_grad for p in enc.parameters())
 
 
+@pytest.mark.parametrize("name, has_batch_norm", [("efficientnet_lite0", True), ("random", False)])
+def test_frozen_encoders_fold_batch_norm_and_give_the_same_features(name, has_batch_norm):
+    plain = E.build_encoder(name).eval()
+    fused = E.build_goal_encoder(name)
+    assert fused.channels_last and not any(isinstance(m, torch.nn.BatchNorm2d) for m in fused.modules())
+    assert any(isinstance(m, torch.nn.BatchNorm2d) for m in plain.modules()) == has_batch_norm
+    x = torch.rand(3, 3, 64, 64)
+    with torch.no_grad():
+        torch.testing.assert_close(fused(x), plain(x), rtol=1e-4, atol=1e-4)
+    fused.train()  # folded: a parent module's train() cannot switch batch statistics back on
+    with torch.no_grad():
+        torch.testing.assert_close(fused(x), plain(x), rtol=1e-4, atol=1e-4)
+
+
+def test_fusion_keeps_the_plain_encoder_when_registration_order_is_not_call_order():
+    class Twisted(torch.nn.Module):  # the batch norm is registered after the conv but normalises the input
+        def __init__(self):
+            super().__init__()
+            self.conv = torch.nn.Conv2d(3, 3, 3, padding=1)
+            self.bn = torch.nn.BatchNorm2d(3)
+            self.bn.running_mean.fill_(0.3)
+            self.bn.running_var.fill_(2.0)
+
+        def forward(self, x):
+            return self.conv(self.bn(x)).mean((2, 3))
+
+    enc = E.FrameEncoder("twisted", Twisted(), 3, (0.5,) * 3, (0.5,) * 3).eval()
+    assert E.fuse_for_inference(enc) is enc
+
+
 def test_resize_frames():
     frames = np.random.default_rng(0).integers(0, 256, (3, 40, 60, 3), dtype=np.uint8)
     out = E.resize_frames(frames, 32)

@@ -71,9 +71,9 @@ def tensors_fingerprint(tensors: dict) -> str:
 
 def encoder_fingerprint(name: str, weights: str | None) -> str:
     """The fingerprint of an encoder as this machine builds it (name + weights)."""
-    from nolo.model.encoders import build_goal_encoder
+    from nolo.model.encoders import build_encoder
 
-    return tensors_fingerprint(build_goal_encoder(name, weights).state_dict())
+    return tensors_fingerprint(build_encoder(name, weights).state_dict())
 
 
 def _encoder_roles(model_cfg: dict) -> dict[str, tuple[str, str | None]]:
