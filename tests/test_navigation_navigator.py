@@ -134,3 +134,32 @@ def test_a_nolo_run_as_the_local_policy(sim, nav_rooms_spec, place_model, two_ro
     assert nav.local_action in (0, 1, 2)
     nav.reset(None, scene.goal_image(scene.goals[0]))  # no video: it runs without context
     assert nav.local.use_context is False and not nav.goal_in_video
+
+
+def test_arrival_steers_a_few_steps_then_stops(place_model, two_room_data):
+    from nolo.actions import Action
+    from nolo.navigation import HierarchicalNavigator
+
+    scene = Dataset(two_room_data).scenes()[0]
+    frames, labels = scene.frames(), scene.labels("ground_truth")
+    goal = scene.goal_image(scene.goals[0])
+    # the goal image itself as the view: its cosine to the goal is 1, so arrival starts at once
+    nav = HierarchicalNavigator(place_model[0], stop_threshold=1.0, stop_cosine=0.9, arrive_steps=2)
+    nav.reset(frames, goal, labels.actions, context_static=labels.static)
+    acts = []
+    for _ in range(3):
+        acts.append(nav.act(goal))
+        nav.executed(int(Action.TURN_LEFT))  # the same frame after a forward move would read as blocked
+    assert Action.STOP not in acts[:2] and acts[2] == Action.STOP
+    assert [t["mode"] for t in nav.trace] == ["arrive", "arrive", "stop"] and nav.trace[0]["goal_cos"] > 0.99
+    # a blocked move while arriving ends it at once: the object (or a wall) is right in front
+    nav.reset(frames, goal, labels.actions, context_static=labels.static)
+    nav.act(goal)
+    nav.executed(int(Action.MOVE_FORWARD))
+    assert nav.act(goal) == Action.STOP and nav.trace[-1]["blocked"]
+    # a cosine above 1 turns it off
+    off = HierarchicalNavigator(place_model[0], stop_threshold=1.0, stop_cosine=1.5)
+    off.reset(frames, goal, labels.actions, context_static=labels.static)
+    assert off.act(goal) != Action.STOP and off.trace[-1]["mode"] != "arrive"
+    with pytest.raises(ValueError, match="arrive_steps"):
+        HierarchicalNavigator(place_model[0], arrive_steps=-1)

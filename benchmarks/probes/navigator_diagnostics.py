@@ -56,6 +56,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--success", default="visible", choices=["visible", "stop"],
                     help="visible: an episode ends in the success region (the paper); stop: only at STOP (Habitat)")
     ap.add_argument("--max-scenes", type=int, default=None)
+    ap.add_argument("--dump", default=None, metavar="FILE.jsonl",
+                    help="write one line per step: the truth (inside the success region, distance, visible pixels) "
+                         "beside the navigator's goal signals (p_stop, p_near, goal_cos)")
     ap.add_argument("--set", nargs="*", default=[], metavar="KEY=VALUE",
                     help="navigator options (NavigatorConfig fields), e.g. goal_match=features view_match=blend")
     args = ap.parse_args(argv)
@@ -82,6 +85,11 @@ def main(argv: list[str] | None = None) -> int:
     except ValueError as exc:
         ap.error(str(exc))
     rows = []
+    dump = None
+    if args.dump:
+        import json
+
+        dump = open(args.dump, "w")  # noqa: SIM115 - closed at the end
     t0 = time.time()
     sim = None
     for scene in scenes:
@@ -118,6 +126,13 @@ def main(argv: list[str] | None = None) -> int:
                     localised += math.hypot(nx - obs.pose.x, nz - obs.pose.z) <= 1.0 and dh <= math.radians(45)
                 inside = sim.is_success(obs, ep.object_id)
                 entered |= inside
+                if dump:
+                    t = nav.trace[-1]
+                    dump.write(json.dumps(dict(
+                        episode=ep.episode_id, step=steps - 1, inside=bool(inside), mode=t["mode"],
+                        distance=round(float(obs.distances[ep.object_id]), 3),
+                        visible=int(obs.visible_pixels[ep.object_id]), p_stop=t["p_stop"], p_near=t["p_near"],
+                        goal_cos=t["goal_cos"])) + "\n")
                 if a == 3:
                     stopped_in, stopped_out = inside, not inside
                     success = inside
@@ -130,6 +145,8 @@ def main(argv: list[str] | None = None) -> int:
                              success=success, stop_in=stopped_in, stop_out=stopped_out, entered=entered))
             print(f"{ep.episode_id}: {'success' if success else 'failure'}, {steps} steps, placed {placed / steps:.2f}, "
                   f"localised {localised / steps:.2f}, goal node right {goal_right} ({time.time() - t0:.0f} s)", file=sys.stderr)
+    if dump:
+        dump.close()
     r = {k: np.array([row[k] for row in rows], float) for k in rows[0]}
     stops = r["stop_in"].sum() + r["stop_out"].sum()
     print(f"{len(rows)} {args.protocol}-start episodes of {len(scenes)} {args.family} {args.split} scenes, "

@@ -11,6 +11,10 @@ run of the same video is the cache hit every later goal in that video gets.
 A step: `act(frame)` on frames of the scene's own video played back (the frame encoder, the
 place model against the goal and every node, the particle filter and the planner), after
 one `reset` with a goal of the scene. Reported as the median and 90th percentile in ms.
+
+Wall time and the process's CPU time are both reported: on a machine shared with other jobs
+the wall time grows with the load, while the CPU time of a one-thread run stays close to
+what an idle core would take.
 """
 
 from __future__ import annotations
@@ -42,29 +46,32 @@ def main(argv: list[str] | None = None) -> int:
     labels = scene.labels("dis")
     frames = scene.frames()
     nav = HierarchicalNavigator(args.place_model, num_threads=args.threads)
-    times = []
+    times, cpu = [], []
     for _ in range(2):
-        t = time.perf_counter()
+        t, c = time.perf_counter(), time.process_time()
         nav.prepare(frames, labels.actions, labels.static)
         times.append(time.perf_counter() - t)
+        cpu.append(time.process_time() - c)
     goal = scene.goal_image(scene.goals[0])
     nav.reset(frames, goal, labels.actions, context_static=labels.static)
-    step = []
+    step, step_cpu = [], []
     for t in range(args.steps):
         frame = frames[t % len(frames)]
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         nav.act(frame)
         step.append(time.perf_counter() - t0)
+        step_cpu.append(time.process_time() - c0)
         nav.executed(int(scene.actions[t % (len(frames) - 1)]))
-    step = 1000 * np.asarray(step[5:])
+    step, step_cpu = 1000 * np.asarray(step[5:]), 1000 * np.asarray(step_cpu[5:])
     g = nav.map["graph"]
     print(f"{scene.scene_id}: {len(frames)} frames, {g.n} nodes, {len(nav.map['closures'])} visual loop closures; "
           f"{args.threads} torch thread(s)")
-    print("| what | time |\n|---|---|")
-    print(f"| prepare a {len(frames)}-frame video (first time) | {times[0]:.2f} s |")
-    print(f"| prepare the same video again (cached) | {1000 * times[1]:.1f} ms |")
-    print(f"| one step with localisation, median | {np.median(step):.1f} ms |")
-    print(f"| one step with localisation, 90th percentile | {np.percentile(step, 90):.1f} ms |")
+    print("| what | wall time | CPU time |\n|---|---|---|")
+    print(f"| prepare a {len(frames)}-frame video (first time) | {times[0]:.2f} s | {cpu[0]:.2f} s |")
+    print(f"| prepare the same video again (cached) | {1000 * times[1]:.1f} ms | {1000 * cpu[1]:.1f} ms |")
+    print(f"| one step with localisation, median | {np.median(step):.1f} ms | {np.median(step_cpu):.1f} ms |")
+    print(f"| one step with localisation, 90th percentile | {np.percentile(step, 90):.1f} ms | "
+          f"{np.percentile(step_cpu, 90):.1f} ms |")
     return 0
 
 

@@ -110,6 +110,16 @@ class PlaceModel(nn.Module):
         h = self.pair_net(torch.cat([ea, eb, ea * eb, (ea - eb).abs()], -1))
         return PairOutput(self.steps_head(h), self.same_head(h).squeeze(-1), self.action_head(h))
 
+    def same_logits(self, ea: Tensor, eb: Tensor) -> Tensor:
+        """`pair(a_i, b_j).same_logit` for every i, j: (len(ea), len(eb)). The first layer's
+        terms in a alone and in b alone are computed once per embedding, not once per pair:
+        40 % fewer multiplications than `pair` on the broadcast grid."""
+        first, d = self.pair_net[0], self.cfg.embed_dim
+        w_a, w_b, w_ab, w_diff = first.weight.split(d, dim=1)
+        h = ((ea @ w_a.T + first.bias)[:, None] + (eb @ w_b.T)[None]
+             + (ea[:, None] * eb[None]) @ w_ab.T + (ea[:, None] - eb[None]).abs() @ w_diff.T)
+        return self.same_head(self.pair_net[1:](h)).squeeze(-1)
+
     def forward(self, fa: Tensor, fb: Tensor, mean: Tensor) -> PairOutput:
         return self.pair(self.embed(fa, mean), self.embed(fb, mean))
 

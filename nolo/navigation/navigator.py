@@ -113,7 +113,14 @@ class NavigatorConfig:
     stop_steps: int = 1
     """STOP when the goal view is at most this many steps away ..."""
     stop_threshold: float = 0.7
-    """... with at least this probability (1.0 or more: never STOP)."""
+    """... with at least this probability (1.0 or more: this rule never STOPs)."""
+    stop_cosine: float = 2.0
+    """Arrival: when the view's centred-feature cosine to the goal image reaches this (above
+    1: never), the goal is in front but usually still a little too far (the views that
+    match best lie 1-1.4 m from the object, the goal images within 1 m): ..."""
+    arrive_steps: int = 2
+    """... the action head steers this many more steps toward the goal image (a blocked move
+    ends them early), then STOP."""
     goal_visit_steps: int = 6
     """Steps spent at a goal node without recognising the goal before it is given up for the next."""
     stall_window: int = 24
@@ -159,9 +166,9 @@ class HierarchicalNavigator:
         for name in ("goal_match", "view_match"):
             if getattr(cfg, name) not in ("place", "features", "blend"):
                 raise ValueError(f"{name} must be place, features or blend, got {getattr(cfg, name)!r}")
-        if cfg.stall_window < 2 or cfg.escape_steps < 0 or cfg.goal_temperature <= 0:
-            raise ValueError(f"need stall_window >= 2, escape_steps >= 0 and goal_temperature > 0, got "
-                             f"{cfg.stall_window}, {cfg.escape_steps}, {cfg.goal_temperature}")
+        if cfg.stall_window < 2 or cfg.escape_steps < 0 or cfg.goal_temperature <= 0 or cfg.arrive_steps < 0:
+            raise ValueError(f"need stall_window >= 2, escape_steps >= 0, goal_temperature > 0 and arrive_steps >= 0, "
+                             f"got {cfg.stall_window}, {cfg.escape_steps}, {cfg.goal_temperature}, {cfg.arrive_steps}")
         self.cfg = cfg
         if num_threads:
             torch.set_num_threads(int(num_threads))
@@ -195,24 +202,27 @@ class HierarchicalNavigator:
             frames = frames[None]
         return encode_frames(self.encoder, resize_frames(frames, self.mcfg.image_size))
 
-    def _video_features(self, frames: np.ndarray, digest: str) -> torch.Tensor:
-        """Encoder features of every frame of a video, through the feature cache when there is one."""
+    def _video_features(self, frames: np.ndarray, digest: str, index: np.ndarray) -> torch.Tensor:
+        """Encoder features of the frames ``index`` of a video (the graph's nodes: the frames
+        a blocked move repeated are left out, and not encoded), through the feature cache when
+        there is one."""
         if self.feature_cache is None:
-            return self._features(frames)
+            return self._features(frames[index])
         from safetensors.torch import load_file, save_file
 
         m = self.mcfg
         from nolo.model.encoders import weights_fingerprint
 
-        path = self.feature_cache / f"{digest}__{m.encoder}-{weights_fingerprint(m.encoder_weights)}__{m.image_size}px.safetensors"
+        which = digest if len(index) == len(frames) else f"{digest}-{content_digest(np.asarray(index, np.int64))}"
+        path = self.feature_cache / f"{which}__{m.encoder}-{weights_fingerprint(m.encoder_weights)}__{m.image_size}px.safetensors"
         if path.is_file():
             try:
                 feats = load_file(str(path))["features"]
-                if len(feats) == len(frames):
+                if len(feats) == len(index):
                     return feats.float()
             except Exception:  # noqa: BLE001 - a damaged cache file is recomputed
                 pass
-        feats = self._features(frames)
+        feats = self._features(frames[index])
         path.parent.mkdir(parents=True, exist_ok=True)
         tmp = path.with_name(path.name + f".{os.getpid()}.tmp")
         save_file({"features": feats.contiguous()}, str(tmp))
@@ -248,7 +258,7 @@ class HierarchicalNavigator:
         if actions.shape != (len(frames) - 1,):
             raise ValueError(f"need N-1 = {len(frames) - 1} context actions, got shape {actions.shape}")
         walk = ContextGraph.from_labels(actions, context_static, self.mcfg.turn_degrees, self.cfg.graph)
-        feats = self._video_features(frames, frames_key)[torch.from_numpy(walk.frames)]
+        feats = self._video_features(frames, frames_key, walk.frames)
         mean = feats.mean(0)
         with torch.no_grad():
             emb = self.model.embed(feats, mean)
@@ -281,16 +291,18 @@ class HierarchicalNavigator:
         n = len(emb)
         out = []
         ks = np.array([-2, -1, 1, 2])
-        for q in range(2, n - 2, max(1, self.cfg.closure_stride)):
-            p = torch.sigmoid(self.model.pair(emb[q], emb).same_logit).numpy()
-            p[max(0, q - g.loop_min_gap): q + g.loop_min_gap + 1] = 0.0
-            p[:2] = p[n - 2:] = 0.0
-            j = int(np.argmax(p))
-            if p[j] < g.visual_threshold:
-                continue
-            around = torch.sigmoid(self.model.pair(emb[torch.from_numpy(q + ks)], emb[torch.from_numpy(j + ks)]).same_logit)
-            if float(around.mean()) >= self.cfg.closure_sequence:
-                out.append((q, j))
+        queries = np.arange(2, n - 2, max(1, self.cfg.closure_stride))
+        for chunk in np.array_split(queries, max(1, len(queries) // 32)):  # 32 x n pairs at a time
+            same = torch.sigmoid(self.model.same_logits(emb[torch.from_numpy(chunk)], emb)).numpy()
+            for q, p in zip(chunk, same, strict=True):
+                p[max(0, q - g.loop_min_gap): q + g.loop_min_gap + 1] = 0.0
+                p[:2] = p[n - 2:] = 0.0
+                j = int(np.argmax(p))
+                if p[j] < g.visual_threshold:
+                    continue
+                around = torch.sigmoid(self.model.pair(emb[torch.from_numpy(q + ks)], emb[torch.from_numpy(j + ks)]).same_logit)
+                if float(around.mean()) >= self.cfg.closure_sequence:
+                    out.append((int(q), j))
         return np.asarray(out, dtype=np.int64).reshape(-1, 2)
 
     @torch.no_grad()
@@ -298,6 +310,7 @@ class HierarchicalNavigator:
         from nolo.serving.policy import load_image
 
         self.goal_features = self._features(load_image(goal_image))
+        self.goal_unit = torch.nn.functional.normalize(self.goal_features[0] - self.map["mean"], dim=0)
         return self._embed(self.goal_features)[0]
 
     @torch.no_grad()
@@ -364,6 +377,7 @@ class HierarchicalNavigator:
         self.own_heading = 0.0
         self.recent: deque[tuple[float, float]] = deque(maxlen=self.cfg.stall_window)
         self.escape = 0
+        self.arriving = -1  # steps left before STOP once the goal view matched; -1: not arriving
         self.trace: list[dict] = []  # per step: pose estimate, node, waypoint, mode (for pictures and probes)
 
     def _replan(self) -> None:
@@ -469,8 +483,9 @@ class HierarchicalNavigator:
             self._track(*self.localiser.estimate())
         to_goal = self.model.pair(e_obs, self.goal_embedding)
         self.local_action = None if self.local is None else int(self.local.act(frame))
-        step = {"blocked": blocked, "margin": round(float(self.margin), 2)}
-        action, mode = self._decide(to_goal, blocked, step)
+        goal_cos = float(torch.nn.functional.normalize(feats[0] - self.map["mean"], dim=0) @ self.goal_unit)
+        step = {"blocked": blocked, "margin": round(float(self.margin), 2), "goal_cos": round(goal_cos, 4)}
+        action, mode = self._decide(to_goal, blocked, step, goal_cos)
         self.last_mode = mode
         step.update(mode=mode, action=int(action), pose=None if self.pose is None else tuple(self.pose))
         self.trace.append(step)
@@ -496,12 +511,22 @@ class HierarchicalNavigator:
         overrode the choice): the dead-reckoning follows it."""
         self.last_action = int(action)
 
-    def _decide(self, to_goal, blocked: bool, step: dict) -> tuple[int, str]:
+    def _decide(self, to_goal, blocked: bool, step: dict, goal_cos: float) -> tuple[int, str]:
         cfg = self.cfg
         p_stop = float(to_goal.within(cfg.stop_steps))
-        step["p_stop"] = round(p_stop, 3)
+        p_near = float(to_goal.within(cfg.approach_steps))
+        step["p_stop"], step["p_near"] = round(p_stop, 3), round(p_near, 3)
         if p_stop >= cfg.stop_threshold:
             return int(Action.STOP), "stop"
+        if self.arriving < 0 and goal_cos >= cfg.stop_cosine:
+            self.arriving = cfg.arrive_steps
+        if self.arriving >= 0:  # the goal view matched: a few steps closer, then STOP
+            if self.arriving == 0 or blocked:
+                return int(Action.STOP), "stop"
+            self.arriving -= 1
+            if self.local_action is not None:
+                return self.local_action, "arrive"
+            return int(to_goal.action_logits.argmax()), "arrive"
         if self.escape == 0 and len(self.recent) >= cfg.stall_window and math.dist(self.recent[0], self.recent[-1]) < cfg.stall_distance:
             self.escape = cfg.escape_steps
             self.recent.clear()
@@ -509,7 +534,7 @@ class HierarchicalNavigator:
         if self.escape > 0:
             self.escape -= 1
             return self._explore(blocked, collector=True), "escape"
-        if float(to_goal.within(cfg.approach_steps)) >= cfg.approach_threshold:
+        if p_near >= cfg.approach_threshold:
             if self.local_action is not None:
                 return self.local_action, "approach"
             if blocked:
