@@ -63,3 +63,48 @@ def test_goal_information_names_a_split_without_scenes(tiny):
     assert "no tiny scenes in split 'unseen_room'" in out.stderr
     out = run_script("goal_information.py", root, "--goal-steps", "2-5")
     assert out.returncode != 0 and "goal steps must look like 1-K" in out.stderr
+
+
+@pytest.fixture(scope="module")
+def tiny_place_model(tmp_path_factory):
+    """An untrained place model over the tiny runs' random encoder: enough for a t-SNE panel."""
+    from nolo.model.place_model import PlaceModel, PlaceModelConfig, save_place_model
+
+    path = tmp_path_factory.mktemp("place") / "place.safetensors"
+    cfg = PlaceModelConfig(encoder="random", feature_dim=256, image_size=32, embed_dim=16, hidden=16)
+    save_place_model(PlaceModel(cfg), path)
+    return path
+
+
+def test_analysis_figures_writes_both_figures_and_finite_numbers(tiny, tiny_place_model, tmp_path):
+    import json
+    import math
+
+    root, run_dir = tiny
+    out_dir = tmp_path / "figures"
+    out = run_script("analysis_figures.py", root, "--run", f"tiny={run_dir}", "--place-model", tiny_place_model,
+                     "--split", "train", "--goal-frame", "40", "--similar", "2", "--others", "1", "--out", out_dir)
+    assert out.returncode == 0, out.stderr
+    assert (out_dir / "gradcam_tiny.png").stat().st_size > 0 and (out_dir / "tsne.png").stat().st_size > 0
+    report = json.loads((out_dir / "analysis.json").read_text())
+    cam = report["gradcam"]["tiny"]
+    assert len(cam["frames"]) == 3 and 0.0 <= cam["mean_abs_diff"] <= 1.0
+    assert cam["reencoded_max_rel_diff"] < 1e-3  # the unfolded encoder gives the cached features back
+    assert sum(cam["raw_saliency_with_goal"]) > 0  # the gradient reaches the context frames
+    assert set(report["tsne"]) == {"tiny", "place:place"}
+    for stats in report["tsne"].values():
+        assert math.isfinite(stats["tsne_ratio"]) and math.isfinite(stats["embedding_ratio"])
+    assert "gradcam tiny:" in out.stdout and "tsne place:place:" in out.stdout
+
+
+@pytest.mark.parametrize("which, message", [("run", "run folder not found"), ("out", "is a file, not a folder")])
+def test_analysis_figures_refuses_a_missing_run_and_a_file_as_out(tiny, tmp_path, which, message):
+    root, run_dir = tiny
+    a_file = tmp_path / "a_file"
+    a_file.write_text("x")
+    run = tmp_path / "missing" if which == "run" else run_dir
+    out = run_script("analysis_figures.py", root, "--run", f"r={run}", "--split", "train", "--goal-frame", "40",
+                     "--out", a_file if which == "out" else tmp_path / "out")
+    errors = [line for line in out.stderr.splitlines() if "error:" in line]
+    assert out.returncode != 0 and "Traceback" not in out.stderr
+    assert len(errors) == 1 and message in errors[0]
