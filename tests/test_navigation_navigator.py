@@ -136,7 +136,7 @@ def test_a_nolo_run_as_the_local_policy(sim, nav_rooms_spec, place_model, two_ro
     assert nav.local.use_context is False and not nav.goal_in_video
 
 
-def test_arrival_steers_a_few_steps_then_stops(place_model, two_room_data):
+def test_arrival_walks_a_few_steps_then_stops(place_model, two_room_data):
     from nolo.actions import Action
     from nolo.navigation import HierarchicalNavigator
 
@@ -150,7 +150,7 @@ def test_arrival_steers_a_few_steps_then_stops(place_model, two_room_data):
     for _ in range(3):
         acts.append(nav.act(goal))
         nav.executed(int(Action.TURN_LEFT))  # the same frame after a forward move would read as blocked
-    assert Action.STOP not in acts[:2] and acts[2] == Action.STOP
+    assert acts == [Action.MOVE_FORWARD, Action.MOVE_FORWARD, Action.STOP]
     assert [t["mode"] for t in nav.trace] == ["arrive", "arrive", "stop"] and nav.trace[0]["goal_cos"] > 0.99
     # a blocked move while arriving ends it at once: the object (or a wall) is right in front
     nav.reset(frames, goal, labels.actions, context_static=labels.static)

@@ -81,7 +81,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("-m", "--method", action="append", required=True, help="NAME=KIND:key=value,... as for nolo eval")
     ap.add_argument("--family", default="apartments")
     ap.add_argument("--split", default="unseen_room")
-    ap.add_argument("--scenes", type=int, default=5, help="first N scenes of the split")
+    ap.add_argument("--scenes", type=int, default=5, help="N scenes spread over the split")
     ap.add_argument("--episodes", type=int, default=2, help="random-start episodes per scene")
     ap.add_argument("--max-steps", type=int, default=120)
     ap.add_argument("--seed", type=int, default=0)
@@ -95,7 +95,9 @@ def main(argv: list[str] | None = None) -> int:
         methods = parse_methods(args.method)
     except ValueError as exc:
         ap.error(str(exc))
-    scenes = Dataset(args.dataset).scenes(family=args.family, split=args.split)[: args.scenes]
+    split_scenes = Dataset(args.dataset).scenes(family=args.family, split=args.split)
+    # spread over the split: its scenes come house by house, five layouts of one house in a row
+    scenes = split_scenes[:: max(1, len(split_scenes) // max(1, args.scenes))][: args.scenes]
     if len(scenes) < 2:
         ap.error(f"need at least 2 {args.family} {args.split} scenes (one gives the other's video), found {len(scenes)}")
     t0 = time.time()
@@ -108,12 +110,15 @@ def main(argv: list[str] | None = None) -> int:
         agree_all = {"other": [], "none": []}
         acts = {"own": [], "other": [], "none": []}
         own_consistent = []
-        for i, scene in enumerate(scenes):
+        for scene in scenes:
             if sim is None or sim.config != scene.simulator_config:
                 sim = make_simulator(scene.backend, scene.simulator_config)
             sim.load_scene(get_backend(scene.backend).scene(scene.scene_id))
             # the next scene of another house (another layout of one house shows the same rooms)
-            other = next(s for s in scenes[i + 1:] + scenes[:i] if s.meta.get("topology") != scene.meta.get("topology"))
+            at = split_scenes.index(scene)
+            other = next((s for s in split_scenes[at + 1:] + split_scenes[:at] if s.meta.get("topology") != scene.meta.get("topology")), None)
+            if other is None:
+                ap.error(f"the split {args.split!r} has one house only: no other house's video to swap in")
             own_ctx = (scene.frames(), scene.labels(labels).actions if labels else None)
             other_ctx = (other.frames(), other.labels(labels).actions if labels else None)
             for ep in scene.episodes("random")[: args.episodes]:

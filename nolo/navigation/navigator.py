@@ -32,7 +32,8 @@ Each step (`act`):
   action head steers to the goal image itself (the local controller);
 * at a goal node that does not show the goal, face the node's view, then give the node up and
   plan to the next one;
-* STOP when P(the goal view is at most `stop_steps` away) exceeds `stop_threshold`;
+* STOP when P(the goal view is at most `stop_steps` away) exceeds `stop_threshold`, or a few
+  steps straight on after the view came to look like the goal image (`stop_cosine`);
 * when its own moves have not taken it `stall_distance` steps in `stall_window` steps, it is
   stuck (a corner, a waypoint behind a wall, an approach to something that only looks like
   the goal): it drops its pose estimate and walks as the collector does for a while;
@@ -118,9 +119,10 @@ class NavigatorConfig:
     """Arrival: when the view's centred-feature cosine to the goal image reaches this (above
     1: never), the goal is in front but usually still a little too far (the views that
     match best lie 1-1.4 m from the object, the goal images within 1 m): ..."""
-    arrive_steps: int = 2
-    """... the action head steers this many more steps toward the goal image (a blocked move
-    ends them early), then STOP."""
+    arrive_steps: int = 3
+    """... it walks this many more steps straight on (a blocked move ends them early: the
+    object, or what stands in front of it), then STOPs. Off under the paper's success rule,
+    where a STOP can only end an episode early; for `--success stop`: stop_cosine=0.65."""
     goal_visit_steps: int = 6
     """Steps spent at a goal node without recognising the goal before it is given up for the next."""
     stall_window: int = 24
@@ -524,9 +526,7 @@ class HierarchicalNavigator:
             if self.arriving == 0 or blocked:
                 return int(Action.STOP), "stop"
             self.arriving -= 1
-            if self.local_action is not None:
-                return self.local_action, "arrive"
-            return int(to_goal.action_logits.argmax()), "arrive"
+            return int(Action.MOVE_FORWARD), "arrive"
         if self.escape == 0 and len(self.recent) >= cfg.stall_window and math.dist(self.recent[0], self.recent[-1]) < cfg.stall_distance:
             self.escape = cfg.escape_steps
             self.recent.clear()
