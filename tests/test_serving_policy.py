@@ -148,6 +148,9 @@ def test_stop_threshold_defaults_to_the_runs_own(run):
     with warnings.catch_warnings():
         warnings.simplefilter("error")
         _warn_policies_that_never_stop({"NOLO": {"kind": "nolo", "run_dir": str(run_dir), "stop_threshold": 0.5}})
+        _warn_policies_that_never_stop({"H": {"kind": "hierarchical", "place_model": "p", "stop_cosine": 0.65}})
+    with pytest.warns(UserWarning, match="NOLO-H never stops by default"):
+        _warn_policies_that_never_stop({"H": {"kind": "hierarchical", "place_model": "p"}})
 
 
 def test_context_without_labels_is_pseudo_labelled(run):

@@ -56,6 +56,10 @@ def _warn_policies_that_never_stop(methods: dict[str, Any]) -> None:
                 warnings.warn(f"method {name!r}: success='stop' needs a STOP, but {spec['run_dir']} was trained on samples "
                               "of one length, so its policy never stops by default; pass stop_threshold (e.g. 0.5)",
                               stacklevel=3)
+            elif isinstance(spec, dict) and spec.get("kind") == "hierarchical" and "stop_threshold" not in spec \
+                    and "stop_cosine" not in spec:
+                warnings.warn(f"method {name!r}: success='stop' needs a STOP, and NOLO-H never stops by default; "
+                              "pass stop_threshold=0.7,stop_cosine=0.65", stacklevel=3)
 
 
 def evaluate(

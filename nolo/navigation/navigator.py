@@ -113,16 +113,18 @@ class NavigatorConfig:
     """... with at least this probability."""
     stop_steps: int = 1
     """STOP when the goal view is at most this many steps away ..."""
-    stop_threshold: float = 0.7
-    """... with at least this probability (1.0 or more: this rule never STOPs)."""
+    stop_threshold: float = 1.0
+    """... with at least this probability (1.0 or more, the default: never). STOP is off by
+    default because under the paper's success rule a STOP can only end an episode early (at
+    0.7 it ended 4-9 % of the episodes outside the region, measured); for the Habitat rule
+    (`--success stop`) use stop_threshold=0.7 with stop_cosine=0.65."""
     stop_cosine: float = 2.0
     """Arrival: when the view's centred-feature cosine to the goal image reaches this (above
-    1: never), the goal is in front but usually still a little too far (the views that
+    1, the default: never), the goal is in front but usually still a little too far (the views that
     match best lie 1-1.4 m from the object, the goal images within 1 m): ..."""
     arrive_steps: int = 3
     """... it walks this many more steps straight on (a blocked move ends them early: the
-    object, or what stands in front of it), then STOPs. Off under the paper's success rule,
-    where a STOP can only end an episode early; for `--success stop`: stop_cosine=0.65."""
+    object, or what stands in front of it), then STOPs."""
     goal_visit_steps: int = 6
     """Steps spent at a goal node without recognising the goal before it is given up for the next."""
     stall_window: int = 24
