@@ -69,6 +69,12 @@ def main(argv: list[str] | None = None) -> int:
         ap.error(f"place model not found: {args.place_model}")
     if args.episodes < 1 or args.max_steps < 1:
         ap.error("--episodes and --max-steps must be >= 1")
+    if args.dump is not None:
+        dump_path = Path(args.dump)
+        if dump_path.exists():
+            ap.error(f"--dump {dump_path} already exists: remove it or name another file")
+        if not dump_path.parent.is_dir():
+            ap.error(f"--dump {dump_path}: folder {dump_path.parent} not found")
     import imageio.v3 as iio
 
     from nolo.data.dataset import Dataset

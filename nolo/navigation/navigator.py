@@ -314,7 +314,7 @@ class HierarchicalNavigator:
         from nolo.serving.policy import load_image
 
         self.goal_features = self._features(load_image(goal_image))
-        self.goal_unit = torch.nn.functional.normalize(self.goal_features[0] - self.map["mean"], dim=0)
+        self.goal_unit = self._centred_unit(self.goal_features[0])
         return self._embed(self.goal_features)[0]
 
     @torch.no_grad()
@@ -326,7 +326,7 @@ class HierarchicalNavigator:
         self.goal_embedding = e_goal
         score = place
         if self.cfg.goal_match in ("features", "blend"):
-            near_best = self._feature_match(self.goal_features[0])
+            near_best = self._feature_match(self.goal_unit)
             score = near_best if self.cfg.goal_match == "features" else place * near_best
         order = np.argsort(-score)
         best = float(score[order[0]])
@@ -481,13 +481,14 @@ class HierarchicalNavigator:
                 self.localiser.move(self.last_action, blocked)
             self._dead_reckon(self.last_action, blocked)
         self.recent.append(self.own_xy)
+        unit = self._centred_unit(feats[0])
         if self.localiser is not None:
-            match = self._view_match(feats[0], e_obs)
+            match = self._view_match(unit, e_obs)
             self.localiser.observe(match)
             self._track(*self.localiser.estimate())
         to_goal = self.model.pair(e_obs, self.goal_embedding)
         self.local_action = None if self.local is None else int(self.local.act(frame))
-        goal_cos = float(torch.nn.functional.normalize(feats[0] - self.map["mean"], dim=0) @ self.goal_unit)
+        goal_cos = float(unit @ self.goal_unit)
         step = {"blocked": blocked, "margin": round(float(self.margin), 2), "goal_cos": round(goal_cos, 4)}
         action, mode = self._decide(to_goal, blocked, step, goal_cos)
         self.last_mode = mode
@@ -496,19 +497,24 @@ class HierarchicalNavigator:
         self.last_action = int(action)
         return int(action)
 
-    def _feature_match(self, feats: torch.Tensor) -> np.ndarray:
-        """Per node: exp(-(best cosine - its cosine) / goal_temperature) of the frozen features
-        centred on the video's mean; 1 at the most similar node."""
-        cos = (self.map["unit"] @ torch.nn.functional.normalize(feats - self.map["mean"], dim=0)).numpy()
+    def _centred_unit(self, feats: torch.Tensor) -> torch.Tensor:
+        """A frozen feature centred on the video's mean, at unit length (what every cosine here compares)."""
+        return torch.nn.functional.normalize(feats - self.map["mean"], dim=0)
+
+    def _feature_match(self, unit: torch.Tensor) -> np.ndarray:
+        """Per node: exp(-(best cosine - its cosine) / goal_temperature) for a `_centred_unit`
+        feature; 1 at the most similar node."""
+        cos = (self.map["unit"] @ unit).numpy()
         return np.exp((cos - cos.max()) / self.cfg.goal_temperature)
 
-    def _view_match(self, feats: torch.Tensor, e_obs: torch.Tensor) -> np.ndarray:
-        """Per node: how well the view matches it (`view_match`), for the particles."""
+    def _view_match(self, unit: torch.Tensor, e_obs: torch.Tensor) -> np.ndarray:
+        """Per node: how well the view (its `_centred_unit` feature and embedding) matches it
+        (`view_match`), for the particles."""
         mode = self.cfg.view_match
         if mode == "features":
-            return self._feature_match(feats)
+            return self._feature_match(unit)
         place = self.model.pair(e_obs, self.map["emb"]).within(self.cfg.localiser.match_steps).numpy()
-        return place if mode == "place" else place * self._feature_match(feats)
+        return place if mode == "place" else place * self._feature_match(unit)
 
     def executed(self, action: int) -> None:
         """Say which action was really executed after the last act() (a replay, or a robot that
