@@ -108,3 +108,31 @@ def test_analysis_figures_refuses_a_missing_run_and_a_file_as_out(tiny, tmp_path
     errors = [line for line in out.stderr.splitlines() if "error:" in line]
     assert out.returncode != 0 and "Traceback" not in out.stderr
     assert len(errors) == 1 and message in errors[0]
+
+
+def test_localisation_replay_recovers_the_moves_of_a_recorded_path():
+    import importlib.util
+    import math
+
+    spec = importlib.util.spec_from_file_location("localisation_replay", BENCH / "localisation_replay.py")
+    probe = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(probe)
+    turn = math.radians(30)
+    # forward, left, left, blocked forward (pose unchanged), right across the +-pi seam, forward
+    path = [(0, 0, math.pi - turn / 2), (0.25, 0, math.pi - turn / 2), (0.25, 0, math.pi + turn / 2),
+            (0.25, 0, math.pi + 1.5 * turn), (0.25, 0, math.pi + 1.5 * turn), (0.25, 0, math.pi + turn / 2),
+            (0.3, 0.1, math.pi + turn / 2)]
+    path = [(x, z, (h + math.pi) % (2 * math.pi) - math.pi) for x, z, h in path]
+    assert probe._actions(__import__("numpy").asarray(path)) == [0, 1, 1, 0, 2, 0]
+
+
+@pytest.mark.parametrize("content, message", [(None, "results file not found"), ('{"episode_id": "x"}\n', "no episode with a recorded path")])
+def test_localisation_replay_refuses_a_missing_or_pathless_results_file(tiny, tiny_place_model, tmp_path, content, message):
+    root, _ = tiny
+    results = tmp_path / "results.jsonl"
+    if content is not None:
+        results.write_text(content)
+    out = run_script("localisation_replay.py", tiny_place_model, root, results)
+    errors = [line for line in out.stderr.splitlines() if "error:" in line]
+    assert out.returncode != 0 and "Traceback" not in out.stderr
+    assert len(errors) == 1 and message in errors[0]

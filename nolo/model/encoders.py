@@ -264,9 +264,11 @@ def resize_frames(frames: np.ndarray | Tensor, size: int) -> Tensor:
 def encode_frames(encoder: nn.Module, frames: Tensor, batch_size: int = 64) -> Tensor:
     """Features of (N, 3, S, S) uint8 frames with a frozen encoder, in batches; (N, D) float32."""
     was_training = encoder.training
-    encoder.eval()
+    if was_training:  # eval()/train() walk every submodule: a cost per call worth skipping at batch 1
+        encoder.eval()
     out = [encoder(frames[i : i + batch_size].float() / 255.0).float() for i in range(0, len(frames), batch_size)]
-    encoder.train(was_training)
+    if was_training:
+        encoder.train()
     return torch.cat(out)
 
 
