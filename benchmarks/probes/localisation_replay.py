@@ -58,6 +58,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("results", help="results.jsonl of a `nolo eval` run whose paths are replayed")
     ap.add_argument("--episodes", type=int, default=15, help="episodes replayed (spread over the file)")
     ap.add_argument("--max-steps", type=int, default=300)
+    ap.add_argument("--dump", default=None, metavar="FILE.jsonl",
+                    help="one line per step: reachable, the best particle right, the margin, the view's best node match")
     ap.add_argument("--set", nargs="*", default=[], metavar="KEY=VALUE", help="navigator options")
     args = ap.parse_args(argv)
     options = dict(kv.split("=", 1) for kv in args.set if "=" in kv)
@@ -68,6 +70,8 @@ def main(argv: list[str] | None = None) -> int:
             ap.error(f"{what} not found: {p}")
     if args.episodes < 1 or args.max_steps < 1:
         ap.error("--episodes and --max-steps must be >= 1")
+    if args.dump is not None and (Path(args.dump).exists() or not Path(args.dump).parent.is_dir()):
+        ap.error(f"--dump {args.dump}: exists already, or its folder does not")
     rows = [json.loads(line) for line in open(args.results)]
     rows = [r for r in rows if r.get("path")]
     if not rows:
@@ -90,6 +94,7 @@ def main(argv: list[str] | None = None) -> int:
     sims: dict = {}
     totals = {k: 0 for k in ("steps", "placed", "localised", "reachable", "particles", "near")}
     t0 = time.time()
+    dump = open(args.dump, "w") if args.dump else None  # noqa: SIM115 - closed at the end
     for r in rows:
         scene = scenes.get(r["scene_id"])
         if scene is None:
@@ -113,11 +118,17 @@ def main(argv: list[str] | None = None) -> int:
             dist = np.hypot(node_truth[:, 0] - p.x, node_truth[:, 1] - p.z)
             dhs = np.abs((node_truth[:, 2] - p.heading + np.pi) % (2 * np.pi) - np.pi)
             counts["steps"] += 1
-            counts["reachable"] += bool(((dist <= 1.0) & (dhs <= math.radians(45))).any())
             if nav.pose is not None:
                 counts["placed"] += 1
                 counts["localised"] += _score(g, node_truth, nav.pose, p)[0]
             right, near = _score(g, node_truth, nav.localiser.estimate()[0], p)
+            reachable = bool(((dist <= 1.0) & (dhs <= math.radians(45))).any())
+            if dump:
+                t = nav.trace[-1]
+                dump.write(json.dumps(dict(episode=r["episode_id"], reachable=reachable, right=bool(right), near=bool(near),
+                                           placed=nav.pose is not None, margin=t["margin"], view_match=t["view_match"],
+                                           mode=t["mode"])) + "\n")
+            counts["reachable"] += reachable
             counts["particles"] += right
             counts["near"] += near
             obs = sim.step(a)
@@ -127,6 +138,8 @@ def main(argv: list[str] | None = None) -> int:
         print(f"{r['episode_id']}: {counts['steps']} steps, localised {counts['localised'] / n:.2f}, "
               f"particles {counts['particles'] / n:.2f}, reachable {counts['reachable'] / n:.2f} "
               f"({time.time() - t0:.0f} s)", file=sys.stderr)
+    if dump:
+        dump.close()
     n = max(totals["steps"], 1)
     print(f"{len(rows)} episodes of {args.results} replayed ({totals['steps']} steps), options {options or 'default'}\n")
     print("| placed (%) | localised (%) | reachable (%) | best particle right (%) | best particle within 1 m (%) |")

@@ -360,6 +360,7 @@ class HierarchicalNavigator:
         self._replan()
         self.pose = None  # (x, y, heading) on the map, or None: not localised
         self.margin = 0.0
+        self.match_max = 0.0  # the view's best match with any node this step (0 without a map)
         self.localiser = None
         if self.map["graph"] is not None:
             if "localiser" not in self.map:  # its look-up tables are built once per map
@@ -486,10 +487,12 @@ class HierarchicalNavigator:
             match = self._view_match(unit, e_obs)
             self.localiser.observe(match)
             self._track(*self.localiser.estimate())
+            self.match_max = float(match.max())
         to_goal = self.model.pair(e_obs, self.goal_embedding)
         self.local_action = None if self.local is None else int(self.local.act(frame))
         goal_cos = float(unit @ self.goal_unit)
-        step = {"blocked": blocked, "margin": round(float(self.margin), 2), "goal_cos": round(goal_cos, 4)}
+        step = {"blocked": blocked, "margin": round(float(self.margin), 2), "goal_cos": round(goal_cos, 4),
+                "view_match": round(self.match_max, 4)}
         action, mode = self._decide(to_goal, blocked, step, goal_cos)
         self.last_mode = mode
         step.update(mode=mode, action=int(action), pose=None if self.pose is None else tuple(self.pose))
