@@ -114,6 +114,8 @@ def test_localisation_replay_recovers_the_moves_of_a_recorded_path():
     import importlib.util
     import math
 
+    import numpy as np
+
     spec = importlib.util.spec_from_file_location("localisation_replay", BENCH / "localisation_replay.py")
     probe = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(probe)
@@ -123,10 +125,12 @@ def test_localisation_replay_recovers_the_moves_of_a_recorded_path():
             (0.25, 0, math.pi + 1.5 * turn), (0.25, 0, math.pi + 1.5 * turn), (0.25, 0, math.pi + turn / 2),
             (0.3, 0.1, math.pi + turn / 2)]
     path = [(x, z, (h + math.pi) % (2 * math.pi) - math.pi) for x, z, h in path]
-    assert probe._actions(__import__("numpy").asarray(path)) == [0, 1, 1, 0, 2, 0]
+    assert probe._actions(np.asarray(path)) == [0, 1, 1, 0, 2, 0]
 
 
-@pytest.mark.parametrize("content, message", [(None, "results file not found"), ('{"episode_id": "x"}\n', "no episode with a recorded path")])
+@pytest.mark.parametrize("content, message", [(None, "results file not found"), ('{"episode_id": "x"}\n', "no episode with a recorded path"),
+                                              ("{broken\n", "not a results.jsonl"),
+                                              ('{"episode_id": "x", "scene_id": "nowhere", "path": [[0, 0, 0]]}\n', "scene nowhere")])
 def test_localisation_replay_refuses_a_missing_or_pathless_results_file(tiny, tiny_place_model, tmp_path, content, message):
     root, _ = tiny
     results = tmp_path / "results.jsonl"

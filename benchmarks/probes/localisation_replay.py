@@ -30,13 +30,15 @@ from pathlib import Path
 
 import numpy as np
 
+from nolo.navigation.odometry import wrap
+
 
 def _actions(path: np.ndarray) -> list[int]:
     """The moves between recorded poses: a heading change is a turn, anything else a forward move
     (a blocked one leaves the pose unchanged, as the simulator does)."""
     out = []
     for a, b in zip(path[:-1], path[1:], strict=True):
-        dh = (b[2] - a[2] + math.pi) % (2 * math.pi) - math.pi
+        dh = float(wrap(b[2] - a[2]))
         out.append(0 if abs(dh) < 1e-3 else (1 if dh > 0 else 2))
     return out
 
@@ -46,7 +48,7 @@ def _score(graph, node_truth: np.ndarray, est, pose) -> tuple[bool, bool]:
     node = int(graph.nearest(est[:2])[0])
     nx, nz, nh = node_truth[node]
     heading = nh + (est[2] - graph.poses[node, 2])  # the estimate's heading relative to the node's
-    dh = abs((heading - pose.heading + math.pi) % (2 * math.pi) - math.pi)
+    dh = abs(float(wrap(heading - pose.heading)))
     close = math.hypot(nx - pose.x, nz - pose.z) <= 1.0
     return close and dh <= math.radians(45), close
 
@@ -72,20 +74,35 @@ def main(argv: list[str] | None = None) -> int:
         ap.error("--episodes and --max-steps must be >= 1")
     if args.dump is not None and (Path(args.dump).exists() or not Path(args.dump).parent.is_dir()):
         ap.error(f"--dump {args.dump}: exists already, or its folder does not")
-    rows = [json.loads(line) for line in open(args.results)]
-    rows = [r for r in rows if r.get("path")]
+    try:
+        rows = [json.loads(line) for line in open(args.results) if line.strip()]
+    except json.JSONDecodeError as exc:
+        ap.error(f"{args.results} is not a results.jsonl (one JSON record per line): {exc}")
+    rows = [r for r in rows if isinstance(r, dict) and r.get("path")]
     if not rows:
         ap.error(f"{args.results} has no episode with a recorded path")
     rows = [rows[i] for i in np.unique(np.linspace(0, len(rows) - 1, min(args.episodes, len(rows))).round().astype(int))]
 
     import imageio.v3 as iio
 
-    from nolo.data.dataset import Dataset
+    from nolo.data.dataset import Dataset, DatasetError
     from nolo.navigation import HierarchicalNavigator
     from nolo.simulator.backends import get_backend, make_simulator
     from nolo.simulator.protocol import Pose
 
     scenes = {s.scene_id: s for s in Dataset(args.dataset).scenes()}
+    episodes = {}
+    for r in rows:  # every replayed episode is found before any work or any file
+        scene = scenes.get(r.get("scene_id"))
+        if scene is None:
+            ap.error(f"scene {r.get('scene_id')} of {args.results} is not in {args.dataset}")
+        try:
+            ep = next((e for e in scene.episodes(r.get("protocol")) if e.episode_id == r.get("episode_id")), None)
+        except DatasetError as exc:
+            ap.error(f"episode {r.get('episode_id')} of {args.results}: {exc}")
+        if ep is None:
+            ap.error(f"episode {r.get('episode_id')} of {args.results} is not in {args.dataset}")
+        episodes[r["episode_id"]] = (scene, ep)
     try:
         nav = HierarchicalNavigator(args.place_model, feature_cache=Path(args.dataset) / ".nolo_cache" / "navigator",
                                     **options)
@@ -96,12 +113,9 @@ def main(argv: list[str] | None = None) -> int:
     t0 = time.time()
     dump = open(args.dump, "w") if args.dump else None  # noqa: SIM115 - closed at the end
     for r in rows:
-        scene = scenes.get(r["scene_id"])
-        if scene is None:
-            ap.error(f"scene {r['scene_id']} of {args.results} is not in {args.dataset}")
+        scene, ep = episodes[r["episode_id"]]
         sim = sims.get(scene.backend) or sims.setdefault(scene.backend, make_simulator(scene.backend, scene.simulator_config))
         sim.load_scene(get_backend(scene.backend).scene(scene.scene_id))
-        ep = next(e for e in scene.episodes(r["protocol"]) if e.episode_id == r["episode_id"])
         labels = scene.labels("dis")
         nav.reset(scene.frames(), np.asarray(iio.imread(ep.goal_image))[..., :3], labels.actions,
                   context_static=labels.static)
@@ -116,7 +130,7 @@ def main(argv: list[str] | None = None) -> int:
             nav.executed(a)
             p = obs.pose
             dist = np.hypot(node_truth[:, 0] - p.x, node_truth[:, 1] - p.z)
-            dhs = np.abs((node_truth[:, 2] - p.heading + np.pi) % (2 * np.pi) - np.pi)
+            dhs = np.abs(wrap(node_truth[:, 2] - p.heading))
             counts["steps"] += 1
             if nav.pose is not None:
                 counts["placed"] += 1
