@@ -114,6 +114,8 @@ def test_resize_frames():
     frames = np.random.default_rng(0).integers(0, 256, (3, 40, 60, 3), dtype=np.uint8)
     out = E.resize_frames(frames, 32)
     assert out.shape == (3, 3, 32, 32) and out.dtype == torch.uint8
+    # resized in chunks: the same bytes as all frames at once
+    assert torch.equal(E.resize_frames(frames, 32, chunk=2), E.resize_frames(frames, 32, chunk=100))
     with pytest.raises(ValueError, match="frames must be"):
         E.resize_frames(frames[..., 0], 32)
 
