@@ -140,3 +140,30 @@ def test_localisation_replay_refuses_a_missing_or_pathless_results_file(tiny, ti
     errors = [line for line in out.stderr.splitlines() if "error:" in line]
     assert out.returncode != 0 and "Traceback" not in out.stderr
     assert len(errors) == 1 and message in errors[0]
+
+
+@pytest.mark.parametrize("args, message", [(["nowhere"], "dataset folder not found"),
+                                           (["{root}", "--poses", "0"], "--poses and --max-scenes must be >= 1"),
+                                           (["{root}", "--family", "nothing"], "no nothing scenes of split")])
+def test_view_retrieval_refuses_bad_arguments_in_one_line(tiny, args, message):
+    root, _ = tiny
+    out = run_script("view_retrieval.py", *[a.format(root=root) for a in args])
+    errors = [line for line in out.stderr.splitlines() if "error:" in line]
+    assert out.returncode != 0 and "Traceback" not in out.stderr
+    assert len(errors) == 1 and message in errors[0]
+
+
+def test_view_retrieval_poolings_keep_the_layout_only_where_asked():
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location("view_retrieval", BENCH / "view_retrieval.py")
+    probe = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(probe)
+    fmap = torch.zeros(1, 3, 4, 4)
+    fmap[0, 0, :2, :2] = 4.0  # one channel lit in the top-left quarter only
+    mirrored = fmap.flip(-1)  # the same content in the top-right quarter
+    for kind in ("mean", "max", "gem3"):  # order-free poolings cannot tell the two apart
+        assert torch.allclose(probe.pool(fmap, kind), probe.pool(mirrored, kind))
+    grid, grid_m = probe.pool(fmap, "grid2"), probe.pool(mirrored, "grid2")
+    assert grid.shape == (1, 12) and not torch.allclose(grid, grid_m)
+    assert float(probe.pool(fmap, "mean")[0, 0]) == pytest.approx(1.0)  # 4 on 4 of 16 cells
