@@ -163,3 +163,18 @@ def test_arrival_walks_a_few_steps_then_stops(place_model, two_room_data):
     assert off.act(goal) != Action.STOP and off.trace[-1]["mode"] != "arrive"
     with pytest.raises(ValueError, match="arrive_steps"):
         HierarchicalNavigator(place_model[0], arrive_steps=-1)
+
+
+def test_closure_candidates_find_the_exhaustive_search_closures(place_model, two_room_data):
+    from nolo.navigation import HierarchicalNavigator
+
+    scene = Dataset(two_room_data).scenes()[0]
+    frames, labels = scene.frames(), scene.labels("ground_truth")
+    every = HierarchicalNavigator(place_model[0])
+    emb = every.prepare(frames, labels.actions, labels.static)["emb"]
+    exhaustive = {tuple(c) for c in every._visual_closures(emb)}
+    # the few nodes most like each query, by embedding cosine, hold its best match
+    fast = HierarchicalNavigator(place_model[0], closure_candidates=16)
+    assert {tuple(c) for c in fast._visual_closures(emb)} == exhaustive
+    with pytest.raises(ValueError, match="closure_candidates"):
+        HierarchicalNavigator(place_model[0], closure_candidates=-1)

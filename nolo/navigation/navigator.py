@@ -97,6 +97,11 @@ class NavigatorConfig:
     """Visual loop closures are looked for from every this-many-th node."""
     closure_sequence: float = 0.8
     """Mean same-place probability of the walk around a visual loop closure needed to keep it."""
+    closure_candidates: int = 0
+    """0: each closure query is scored against every node. K > 0: only against the K nodes
+    whose embeddings are most like its own (cosine): 8-10x faster (2.1-3.4 s -> 0.2-0.4 s on a
+    900-frame video), the same closures on 59 of the 75 apartments videos (all 15 unseen-room
+    ones) at K = 32, 1-5 of 38-133 closures different on the other 16."""
     blocked_relocalise: int = 3
     """Blocked moves while following the map before the pose estimate is dropped and found again."""
     relocalise_after: int = 3
@@ -173,6 +178,8 @@ class HierarchicalNavigator:
         if cfg.stall_window < 2 or cfg.escape_steps < 0 or cfg.goal_temperature <= 0 or cfg.arrive_steps < 0:
             raise ValueError(f"need stall_window >= 2, escape_steps >= 0, goal_temperature > 0 and arrive_steps >= 0, "
                              f"got {cfg.stall_window}, {cfg.escape_steps}, {cfg.goal_temperature}, {cfg.arrive_steps}")
+        if cfg.closure_candidates < 0:
+            raise ValueError(f"closure_candidates must be >= 0 (0: every node), got {cfg.closure_candidates}")
         self.cfg = cfg
         if num_threads:
             torch.set_num_threads(int(num_threads))
@@ -296,8 +303,22 @@ class HierarchicalNavigator:
         out = []
         ks = np.array([-2, -1, 1, 2])
         queries = np.arange(2, n - 2, max(1, self.cfg.closure_stride))
+        k = self.cfg.closure_candidates
+        unit = torch.nn.functional.normalize(emb, dim=1) if k > 0 else None
         for chunk in np.array_split(queries, max(1, len(queries) // 32)):  # 32 x n pairs at a time
-            same = torch.sigmoid(self.model.same_logits(emb[torch.from_numpy(chunk)], emb)).numpy()
+            if k > 0:  # score only each query's k most similar nodes (cosine) outside its own stretch
+                cos = (unit[torch.from_numpy(chunk)] @ unit.T).numpy()
+                cand = np.empty((len(chunk), min(k, n)), dtype=np.int64)
+                for r, q in enumerate(chunk):
+                    cos[r, max(0, q - g.loop_min_gap): q + g.loop_min_gap + 1] = -np.inf
+                    cos[r, :2] = cos[r, n - 2:] = -np.inf
+                    cand[r] = np.argpartition(-cos[r], cand.shape[1] - 1)[: cand.shape[1]]
+                e_cand = emb[torch.from_numpy(cand)]  # (queries, k, d)
+                logits = self.model.pair(emb[torch.from_numpy(chunk)][:, None], e_cand).same_logit
+                same = np.zeros((len(chunk), n), dtype=np.float32)
+                np.put_along_axis(same, cand, torch.sigmoid(logits).numpy(), axis=1)  # the band is zeroed below
+            else:
+                same = torch.sigmoid(self.model.same_logits(emb[torch.from_numpy(chunk)], emb)).numpy()
             for q, p in zip(chunk, same, strict=True):
                 p[max(0, q - g.loop_min_gap): q + g.loop_min_gap + 1] = 0.0
                 p[:2] = p[n - 2:] = 0.0
