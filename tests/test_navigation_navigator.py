@@ -170,7 +170,7 @@ def test_closure_candidates_find_the_exhaustive_search_closures(place_model, two
 
     scene = Dataset(two_room_data).scenes()[0]
     frames, labels = scene.frames(), scene.labels("ground_truth")
-    every = HierarchicalNavigator(place_model[0])
+    every = HierarchicalNavigator(place_model[0], closure_candidates=0)
     emb = every.prepare(frames, labels.actions, labels.static)["emb"]
     exhaustive = {tuple(c) for c in every._visual_closures(emb)}
     # the few nodes most like each query, by embedding cosine, hold its best match

@@ -1,6 +1,7 @@
 """How fast is NOLO-H? Preparing a context video, and one step with localisation, on one core.
 
     .venv/bin/python benchmarks/speed/bench_navigator.py PLACE_MODEL DATASET [--scene ID] [--steps 200] [--threads 1]
+        [--set closure_candidates=32 ...]
 
 Preparing: a 900-frame context video from pixels to a map (the encoder on every frame, the
 place-model embeddings, the sequence-checked loop closures, the drift correction, the graph),
@@ -33,7 +34,11 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--scene", default=None, help="scene id (default: the first of the dataset)")
     ap.add_argument("--steps", type=int, default=200)
     ap.add_argument("--threads", type=int, default=1, help="torch threads (1: one core)")
+    ap.add_argument("--set", nargs="*", default=[], metavar="KEY=VALUE", help="navigator options (NavigatorConfig fields)")
     args = ap.parse_args(argv)
+    options = dict(kv.split("=", 1) for kv in args.set if "=" in kv)
+    if len(options) != len(args.set):
+        ap.error(f"--set takes KEY=VALUE pairs, got {args.set}")
     if not Path(args.place_model).is_file():
         ap.error(f"place model not found: {args.place_model}")
     if args.steps < 1 or args.threads < 1:
@@ -45,7 +50,10 @@ def main(argv: list[str] | None = None) -> int:
     scene = ds.scene(args.scene) if args.scene else ds.scenes()[0]
     labels = scene.labels("dis")
     frames = scene.frames()
-    nav = HierarchicalNavigator(args.place_model, num_threads=args.threads)
+    try:
+        nav = HierarchicalNavigator(args.place_model, num_threads=args.threads, **options)
+    except ValueError as exc:
+        ap.error(str(exc))
     times, cpu = [], []
     for _ in range(2):
         t, c = time.perf_counter(), time.process_time()

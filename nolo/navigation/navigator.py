@@ -97,11 +97,12 @@ class NavigatorConfig:
     """Visual loop closures are looked for from every this-many-th node."""
     closure_sequence: float = 0.8
     """Mean same-place probability of the walk around a visual loop closure needed to keep it."""
-    closure_candidates: int = 0
-    """0: each closure query is scored against every node. K > 0: only against the K nodes
-    whose embeddings are most like its own (cosine): 8-10x faster (2.1-3.4 s -> 0.2-0.4 s on a
-    900-frame video), the same closures on 59 of the 75 apartments videos (all 15 unseen-room
-    ones) at K = 32, 1-5 of 38-133 closures different on the other 16."""
+    closure_candidates: int = 32
+    """Each closure query is scored against the K nodes whose embeddings are most like its own
+    (cosine); 0: against every node. At K = 32, 8-10x faster than every node (2.1-3.4 s ->
+    0.2-0.4 s on a 900-frame video) and the same closures on 59 of the 75 apartments videos,
+    every evaluation video among them (unseen rooms and layouts); 1-5 of 38-133 differ on 16
+    training videos."""
     blocked_relocalise: int = 3
     """Blocked moves while following the map before the pose estimate is dropped and found again."""
     relocalise_after: int = 3
