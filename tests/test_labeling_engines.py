@@ -170,3 +170,42 @@ def test_mujoco_momentum_calibrates_the_full_turn(tmp_path):
     # 30 degrees at a 60 degree lens moves the image centre by ~0.45 W; the residue by ~0.16 W
     assert cal["turn_shift"] > 0.35 and cal["rotation_mode"] > 0.35
     assert _accuracy(labels, z["actions"]) >= 0.65
+
+
+def test_doom_slides_along_walls_are_labelled_forward(tmp_path):
+    """Doom's collision response slides a forward move along the wall: the image moves sideways
+    like a turn, but with parallax. The slide test must relabel such pairs MoveForward and leave
+    the turns."""
+    pytest.importorskip("vizdoom")
+    import nolo.labeling.rule as rule
+
+    spec = Spec("t-doom-slide", "doom", 64, 2, 200, "my_way_home", step=6, turn=30.0)
+    frames, actions, motion, turns, blocked = render(spec)
+    acts = np.asarray(actions)
+    labels = _label(frames)
+    saved = rule.SLIDE_ROTATION
+    try:
+        rule.SLIDE_ROTATION = float("inf")  # the same labeler without the slide test
+        plain = _label(frames)
+    finally:
+        rule.SLIDE_ROTATION = saved
+    cal = labels.info["calibration"]
+    assert cal["slides_relabelled"] > 0 and plain.info["calibration"]["slides_relabelled"] == 0
+    fwd = acts == FORWARD
+    assert _accuracy(labels, acts, fwd) > _accuracy(plain, acts, fwd) + 0.05
+    assert _accuracy(labels, acts, ~fwd) >= _accuracy(plain, acts, ~fwd) - 0.02  # the turns stay turns
+    relabelled = (labels.actions != plain.actions)
+    assert np.all(labels.confidence[relabelled] < 1.0)  # a close call says so
+
+
+def test_doom_momentum_calibrates_the_turn_not_its_residue(tmp_path):
+    """Frames taken before the player stops leave part of each turn in the next pair: a
+    rotation mode well below the top one is that residue, and must not become the turn."""
+    pytest.importorskip("vizdoom")
+    spec = Spec("t-doom-mom", "doom", 224, 53, 350, "my_way_home", step=6, turn=30.0, settle=False)
+    frames, actions, motion, turns, blocked = render(spec)
+    labels = _label(frames)
+    cal = labels.info["calibration"]
+    # a 30 degree turn at Doom's 90 degree lens moves the image centre by ~0.29 W (the residue: ~0.16 W)
+    assert cal["turn_shift"] > 0.24, cal
+    assert _accuracy(labels, actions) >= 0.85

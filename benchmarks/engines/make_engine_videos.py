@@ -1,6 +1,6 @@
 """Egocentric videos with known per-step actions from engines that are not nolo's house simulator.
 
-    .venv/bin/python benchmarks/engines/make_engine_videos.py OUT [--steps 350] [--only doom mujoco miniworld]
+    .venv/bin/python benchmarks/engines/make_engine_videos.py OUT [--steps 350] [--only doom mujoco miniworld] [--seed-offset 50]
 
 Engines (all from PyPI; install with ``.venv/bin/pip install -e .[engines]``):
 
@@ -29,7 +29,7 @@ import math
 import os
 import sys
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
@@ -467,11 +467,16 @@ def main(argv=None) -> int:
     ap.add_argument("out")
     ap.add_argument("--steps", type=int, default=350, help="steps per video")
     ap.add_argument("--only", nargs="*", default=None, help="engines or video names to make")
+    ap.add_argument("--seed-offset", type=int, default=0,
+                    help="added to every video's seed: the same cameras and motions on other walks (a held-out set)")
     args = ap.parse_args(argv)
+    if args.steps < 2 or args.seed_offset < 0:
+        ap.error(f"--steps must be >= 2 and --seed-offset >= 0, got {args.steps} and {args.seed_offset}")
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     metas = []
     for spec in specs(args.steps):
+        spec = replace(spec, seed=spec.seed + args.seed_offset)
         if args.only and spec.engine not in args.only and spec.name not in args.only:
             continue
         meta = make_video(spec, out)

@@ -60,12 +60,20 @@ ROT_RESIDUAL_MAX = 0.6
 ROT_GAIN_MIN = 0.6
 ALIAS_RATIO = 0.5
 MODE_SHARE = 0.3
+RESIDUE_SHARE = 0.6  # share of the top mode's voters that follow a larger turn for the top mode to count as momentum's residue
+MODE_BELOW = 0.75  # a rotation mode below this share of the top mode is a momentum residue, never the turn
 # Horizontal fields of view tried for the exact turn model (degrees); a phone's main camera is ~65-75.
 YAW_FOVS = (35.0, 50.0, 65.0, 80.0, 95.0, 110.0)
 YAW_PITCHES = (0.0, -10.0, -20.0, -30.0)  # camera pitch (degrees, negative = looking down) tried with them
 YAW_VOTERS = 16  # voters used to pick the turn model (candidates are compared on the warp alone: no flow)
 # Centre shifts tried for each yaw model, relative to the pure-shift estimate (which overestimates it).
 YAW_SHIFT_SCALES = np.arange(0.70, 1.051, 0.05)
+# A pair labelled a turn whose whole image motion a pure rotation explains SLIDE_ROTATION times
+# worse than the video's median turn does, and that forward motion explains nearly as well (its
+# residual within SLIDE_FORWARD times the turn's), moved with parallax: a forward step sliding
+# along a wall (a game engine's collision response), not a turn. Relabelled MoveForward.
+SLIDE_ROTATION = 2.0
+SLIDE_FORWARD = 1.5
 MIN_VOTES = 2.0  # below this total vote weight the video is taken to contain no turns
 MIN_OVERLAP = 0.15
 CENTRE_TOLERANCE = 0.05  # fraction of width: residual sideways flow at the centre a right hypothesis may leave
@@ -291,12 +299,23 @@ def calibrate_turn_shift(scorer, states: list, e_forward: np.ndarray, width: int
                  and rs[b] >= MODE_SHARE * rs.max()]
         # A larger mode must explain its voters clearly better than the top mode does (either
         # sign): a texture that repeats across the frame lines a turn up at a second, wrong shift.
-        peaks = [b for b in peaks if b <= j or _beats_top(scorer, states, [i for i, v in vbin.items() if abs(v - b) <= 1],
-                                                          rot_votes, float(grid[j]))]
+        # A mode well below the top one is what momentum leaves of a turn in the next pair, not the
+        # turn: the top mode stands unless a mode within MODE_BELOW of it (or above) holds.
+        peaks = [b for b in peaks if grid[b] >= MODE_BELOW * grid[j] and (
+            b <= j or _beats_top(scorer, states, [i for i, v in vbin.items() if abs(v - b) <= 1], rot_votes, float(grid[j])))]
         if peaks:
             jr = max(peaks)
             mode_info = {"rotation_mode": round(float(grid[jr]), 4), "rotation_votes": round(float(rw.sum()), 3),
                          "top_mode": round(float(grid[j]), 4)}
+            if jr > j:
+                # A larger mode replaces the top one only where the top one is momentum's residue:
+                # its voters then come right after a turn of the same sign by the larger shift. (A
+                # texture alias of the true turn has no such order.)
+                share = _residue_share(scorer, states, [i for i, _, b in voters if abs(b - j) <= 1], signs,
+                                       float(grid[j]), float(grid[jr]))
+                mode_info["residue_share"] = round(share, 3)
+                if share < RESIDUE_SHARE:
+                    jr = j
             if jr != j and rs[jr] >= MIN_VOTES / 2:
                 j = jr
     sel = slice(max(j - 1, 0), j + 2)
@@ -343,6 +362,20 @@ def calibrate_turn_shift(scorer, states: list, e_forward: np.ndarray, width: int
             out.update(turn_shift=round(best[3], 5), turn_model="yaw", horizontal_fov=float(best[1]),
                        pitch=float(best[2]), focal=round(0.5 / math.tan(math.radians(best[1]) / 2), 5))
     return out
+
+
+def _residue_share(scorer, states: list, pairs: list[int], signs: dict[int, float], c_top: float, c_mode: float) -> float:
+    """Of the top mode's voters, the share whose previous pair is a turn of the same sign by the
+    larger shift c_mode (explained by it better than by forward motion and by c_top)."""
+    hits = total = 0
+    for i in pairs:
+        if i < 1 or states[i - 1] is None:
+            continue
+        sign = signs.get(i, 1.0)
+        e = scorer.errors(states[i - 1], [("shift", sign * c_mode), ("shift", sign * c_top), ("zoom", FORWARD_ZOOMS[0])])
+        total += 1
+        hits += bool(np.isfinite(e[0]) and e[0] < np.nanmin(e[1:]))
+    return hits / total if total else 0.0
 
 
 def _beats_top(scorer, states: list, pairs: list[int], rot_votes: dict, c_top: float) -> bool:
@@ -439,14 +472,18 @@ def label_pairs(frames: list[np.ndarray], scorer, static_frames: list[np.ndarray
     e_fwd = np.where(zoomed, errors[:, 0], np.nan)
     calib = calibrate_turn_shift(scorer, states, e_fwd, width)
     turns = turn_hypotheses(calib) if calib["turn_shift"] is not None else None
+    turn_flows: dict[int, list] = {}  # pair: the flow left after each turn hypothesis (for the slide test)
     for t in range(n):
         if static[t]:
             continue
         if turns is not None:
             errors[t, 1:] = scorer.errors(states[t], turns)
+            turn_flows[t] = list(getattr(scorer, "last_flows", [None, None]))
         if not np.isfinite(errors[t, 0]) or np.nanmin(errors[t]) < errors[t, 0]:
             add_zooms(t)
     actions, confidence, tau = decide(errors, static)
+    if turns is not None:
+        calib.update(relabel_slides(actions, confidence, errors, tau, turn_flows, turns, width, frames[0].shape[0]))
     calib["temperature"] = round(tau, 4)
     calib["exposure_jitter"] = round(jitter, 4)
     calib["exposure_matched"] = bool(getattr(scorer, "exposure", False))
@@ -454,6 +491,36 @@ def label_pairs(frames: list[np.ndarray], scorer, static_frames: list[np.ndarray
 
 
 HYPOTHESIS_ACTIONS = np.array([Action.MOVE_FORWARD, Action.TURN_LEFT, Action.TURN_RIGHT], dtype=np.int64)
+
+
+def relabel_slides(actions: np.ndarray, confidence: np.ndarray, errors: np.ndarray, tau: float, turn_flows: dict,
+                   turns: list, width: int, height: int) -> dict[str, Any]:
+    """Relabel, in place, the turns that moved with parallax as MoveForward (see SLIDE_ROTATION).
+
+    A turn's image motion is the same at every depth; a sideways slide along a wall moves the
+    near wall more than the far end of the corridor, which the calibrated turn hypothesis plus
+    a little flow can still line up photometrically. `parallax_fit` measures how far the whole
+    motion is from a pure rotation; the video's own median over its turns says what a turn
+    leaves (flow noise, lens), so the test needs no threshold in pixels. A relabelled pair's
+    confidence is the forward hypothesis's softmax weight: it was a close call."""
+    turned = [t for t in turn_flows if actions[t] != Action.MOVE_FORWARD]
+    rot = {}
+    for t in turned:
+        k = int(actions[t]) - 1
+        flow = turn_flows[t][k] if k < len(turn_flows[t]) else None
+        if flow is not None:
+            rot[t] = parallax_fit(displacement(*turns[k], flow[0], width, height), flow[1])["rot"] * 48.0 / width
+    if len(rot) < 8:  # too few turns to say what a turn leaves
+        return {"slides_relabelled": 0}
+    median = float(np.nanmedian(list(rot.values())))
+    slid = [t for t, r in rot.items() if r > SLIDE_ROTATION * median
+            and errors[t, 0] < SLIDE_FORWARD * errors[t, int(actions[t])]]
+    for t in slid:
+        e = np.where(np.isfinite(errors[t]), errors[t], np.inf)
+        p = np.exp(-(e - e.min()) / tau)
+        actions[t] = Action.MOVE_FORWARD
+        confidence[t] = float(p[0] / p.sum())
+    return {"turn_rotation_residual": round(median, 4), "slides_relabelled": len(slid)}
 
 
 def decide(errors: np.ndarray, static: np.ndarray) -> tuple[np.ndarray, np.ndarray, float]:
