@@ -28,7 +28,6 @@ if [ ! -f "$stamp" ] || [ pyproject.toml -nt "$stamp" ]; then
   # torch and torchvision first, as a pair that imports together
   .venv/bin/python -c "import torch, torchvision" 2>/dev/null || \
     .venv/bin/python -m pip install -q "torch==2.14.1" "torchvision==0.29.1"
-  # engines: ViZDoom and MuJoCo, for the labeler tests on videos of other engines (tests/test_labeling_engines.py)
-  .venv/bin/python -m pip install -q -e ".[dev,engines]"
+  .venv/bin/python -m pip install -q -e ".[dev]"
   touch "$stamp"
 fi

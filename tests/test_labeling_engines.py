@@ -15,7 +15,40 @@ import pytest
 ENGINES = Path(__file__).resolve().parents[1] / "benchmarks" / "engines"
 sys.path.insert(0, str(ENGINES))
 
-from make_engine_videos import FORWARD, LEFT, RIGHT, Spec, consistency, make_video, render  # noqa: E402
+from make_engine_videos import FORWARD, LEFT, RIGHT, Spec, consistency, render  # noqa: E402
+
+
+def _needs(module: str) -> None:
+    """Skip without an optional engine; found without importing it (an engine's import may set up GL)."""
+    import importlib.util
+
+    if importlib.util.find_spec(module) is None:
+        pytest.skip(f"{module} is not installed (pip install -e .[engines])")
+
+
+def _make_isolated(spec: Spec, out: Path) -> dict:
+    """make_video in a child process: ViZDoom's and MuJoCo's GL contexts must not share a process
+    with the test session's house simulator (in one process they crash it or change its renders)."""
+    import dataclasses
+    import json
+    import subprocess
+
+    code = ("import json, sys; from pathlib import Path; sys.path.insert(0, sys.argv[3]); "
+            "from make_engine_videos import Spec, make_video; "
+            "print(json.dumps(make_video(Spec(**json.loads(sys.argv[1])), Path(sys.argv[2]))))")
+    run = subprocess.run([sys.executable, "-c", code, json.dumps(dataclasses.asdict(spec)), str(out), str(ENGINES)],
+                         capture_output=True, text=True, timeout=600)
+    if run.returncode != 0:
+        raise RuntimeError(run.stderr[-3000:])
+    return json.loads(run.stdout.strip().splitlines()[-1])
+
+
+def _rendered(spec: Spec, out: Path):
+    """(frames decoded from the video, the npz record) of a video made in a child process."""
+    from nolo.data.video import read_video
+
+    _make_isolated(spec, out)
+    return list(read_video(out / f"{spec.name}.mp4")), np.load(out / f"{spec.name}.npz")
 
 
 def _label(frames):
@@ -45,10 +78,10 @@ def test_miniworld_stock_env_wide_lens():
 
 
 def test_mujoco_maze_with_momentum(tmp_path):
-    pytest.importorskip("mujoco")
+    _needs("mujoco")
     spec = Spec("t-mj", "mujoco", 64, 3, 60, fov=60.0, step=0.25, turn=30.0, momentum=0.35)
     try:
-        meta = make_video(spec, tmp_path)
+        meta = _make_isolated(spec, tmp_path)
     except Exception as exc:  # noqa: BLE001 - no headless OpenGL here
         pytest.skip(f"MuJoCo cannot render offscreen here: {exc}")
     z = np.load(tmp_path / "t-mj.npz")
@@ -63,10 +96,10 @@ def test_mujoco_maze_with_momentum(tmp_path):
 
 
 def test_doom_corridor(tmp_path):
-    pytest.importorskip("vizdoom")
+    _needs("vizdoom")
     spec = Spec("t-doom", "doom", 64, 1, 50, "my_way_home", step=6, turn=30.0)
-    frames, actions, motion, turns, blocked = render(spec)
-    acts, motion = np.asarray(actions), np.asarray(motion)
+    frames, z = _rendered(spec, tmp_path)
+    acts, motion = z["actions"], z["motion"]
     assert len(frames) == len(acts) + 1 and len(acts) >= 40
     assert set(np.unique(acts)) <= {FORWARD, LEFT, RIGHT}
     # Doom's turns are exact; its forward moves translate without rotating (and may slide along walls)
@@ -154,12 +187,12 @@ def test_parallax_fit_tells_rotation_from_translation():
 def test_mujoco_momentum_calibrates_the_full_turn(tmp_path):
     """Momentum spills 35 % of a 30 degree turn into the next (forward) pair: the calibration must
     take the turn's rotation mode, not the more frequent 10.5 degree residue."""
-    pytest.importorskip("mujoco")
+    _needs("mujoco")
     from nolo.labeling import label_video
 
     spec = Spec("t-mjm", "mujoco", 64, 3, 120, fov=60.0, step=0.25, turn=30.0, momentum=0.35)
     try:
-        make_video(spec, tmp_path)
+        _make_isolated(spec, tmp_path)
     except Exception as exc:  # noqa: BLE001 - no headless OpenGL here
         pytest.skip(f"MuJoCo cannot render offscreen here: {exc}")
     z = np.load(tmp_path / "t-mjm.npz")
@@ -176,12 +209,12 @@ def test_doom_slides_along_walls_are_labelled_forward(tmp_path):
     """Doom's collision response slides a forward move along the wall: the image moves sideways
     like a turn, but with parallax. The slide test must relabel such pairs MoveForward and leave
     the turns."""
-    pytest.importorskip("vizdoom")
+    _needs("vizdoom")
     import nolo.labeling.rule as rule
 
     spec = Spec("t-doom-slide", "doom", 64, 2, 200, "my_way_home", step=6, turn=30.0)
-    frames, actions, motion, turns, blocked = render(spec)
-    acts = np.asarray(actions)
+    frames, z = _rendered(spec, tmp_path)
+    acts = z["actions"]
     labels = _label(frames)
     saved = rule.SLIDE_ROTATION
     try:
@@ -201,9 +234,10 @@ def test_doom_slides_along_walls_are_labelled_forward(tmp_path):
 def test_doom_momentum_calibrates_the_turn_not_its_residue(tmp_path):
     """Frames taken before the player stops leave part of each turn in the next pair: a
     rotation mode well below the top one is that residue, and must not become the turn."""
-    pytest.importorskip("vizdoom")
+    _needs("vizdoom")
     spec = Spec("t-doom-mom", "doom", 224, 53, 350, "my_way_home", step=6, turn=30.0, settle=False)
-    frames, actions, motion, turns, blocked = render(spec)
+    frames, z = _rendered(spec, tmp_path)
+    actions = z["actions"]
     labels = _label(frames)
     cal = labels.info["calibration"]
     # a 30 degree turn at Doom's 90 degree lens moves the image centre by ~0.29 W (the residue: ~0.16 W)
