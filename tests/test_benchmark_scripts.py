@@ -167,3 +167,14 @@ def test_view_retrieval_poolings_keep_the_layout_only_where_asked():
     grid, grid_m = probe.pool(fmap, "grid2"), probe.pool(mirrored, "grid2")
     assert grid.shape == (1, 12) and not torch.allclose(grid, grid_m)
     assert float(probe.pool(fmap, "mean")[0, 0]) == pytest.approx(1.0)  # 4 on 4 of 16 cells
+
+
+@pytest.mark.parametrize("args, message", [(["--variant", "x=stop_threshold"], "K=V pairs"),
+                                           (["--variant", "x=no_such_option=1"], "unknown navigator option"),
+                                           (["--variant", "=correct_drift=false"], "has no name")])
+def test_map_error_refuses_bad_variants_in_one_line(tiny, tiny_place_model, args, message):
+    root, _ = tiny
+    out = run_script("map_error.py", tiny_place_model, root, *args)
+    errors = [line for line in out.stderr.splitlines() if "error:" in line]
+    assert out.returncode != 0 and "Traceback" not in out.stderr
+    assert len(errors) == 1 and message in errors[0]
