@@ -4,6 +4,14 @@ from __future__ import annotations
 
 import pytest
 
+try:
+    # Triton (pulled in by torch) must load before Mesa's llvmpipe (nolo/simulator/miniworld_backend.py
+    # says why); a test that renders a stock MiniWorld environment first would otherwise leave the
+    # first house simulator of the session to crash the process.
+    import triton  # noqa: F401
+except ImportError:
+    pass
+
 from nolo.simulator.scenes import DoorSpec
 from tests.helpers.floor_plans import box, make_spec, room
 
