@@ -377,3 +377,50 @@ def test_error_messages_name_the_file(tmp_path):
 
 def test_action_codes_match_the_action_space():
     assert (F, L, R) == (Action.MOVE_FORWARD, Action.TURN_LEFT, Action.TURN_RIGHT)
+
+
+def _block_walk(after_block: str, n_blocks: int = 8):
+    """Per-pair hypothesis errors (F, L, R), no-motion flags and labels of a walk with n_blocks
+    blocked moves; after each, the next pair is a clear turn (``after_block="turn"``) or a clear
+    forward step (a walker who paused: ``"forward"``), and one last ambiguous pair after a block
+    that forward explains a little better than a left turn."""
+    import numpy as np
+
+    from nolo.labeling.rule import decide
+
+    rows, static = [], []
+    for _ in range(n_blocks):
+        rows += [[0.3, 2.0, 2.0], [np.nan, np.nan, np.nan]]
+        static += [False, True]
+        rows.append([2.0, 0.3, 2.0] if after_block == "turn" else [0.3, 2.0, 2.0])
+        static.append(False)
+    rows += [[0.3, 2.0, 2.0], [np.nan, np.nan, np.nan], [0.50, 0.52, 2.0]]
+    static += [False, True, False]
+    errors, static = np.array(rows), np.array(static)
+    actions, confidence, tau = decide(errors, static)
+    return errors, static, actions, confidence, tau
+
+
+def test_after_a_block_an_unsure_forward_is_a_turn_where_the_video_turns_after_blocks():
+    from nolo.actions import Action
+    from nolo.labeling.rule import relabel_after_blocks
+
+    errors, static, actions, confidence, tau = _block_walk("turn")
+    assert actions[-1] == Action.MOVE_FORWARD and confidence[-1] < 0.8  # the close call, before
+    info = relabel_after_blocks(actions, confidence, errors, static, tau)
+    assert info == {"turns_after_blocks": 1.0, "block_turns_relabelled": 1}
+    assert actions[-1] == Action.TURN_LEFT and confidence[-1] < 0.8
+    assert (actions[0::3] == Action.MOVE_FORWARD).all()  # the forward steps before each block are left alone
+
+
+def test_a_walker_who_pauses_keeps_the_forward_steps_after_the_pauses():
+    from nolo.actions import Action
+    from nolo.labeling.rule import relabel_after_blocks
+
+    errors, static, actions, confidence, tau = _block_walk("forward")
+    info = relabel_after_blocks(actions, confidence, errors, static, tau)
+    assert info["block_turns_relabelled"] == 0 and info["turns_after_blocks"] == 0.0
+    assert actions[-1] == Action.MOVE_FORWARD
+    # too few blocks to say what the video does after one: nothing changes either
+    errors, static, actions, confidence, tau = _block_walk("turn", n_blocks=3)
+    assert relabel_after_blocks(actions, confidence, errors, static, tau)["block_turns_relabelled"] == 0

@@ -74,6 +74,14 @@ YAW_SHIFT_SCALES = np.arange(0.70, 1.051, 0.05)
 # along a wall (a game engine's collision response), not a turn. Relabelled MoveForward.
 SLIDE_ROTATION = 2.0
 SLIDE_FORWARD = 1.5
+# A blocked forward move leaves the frame unchanged; trying forward again stays blocked, so the
+# moving pair after it is a turn. A video follows that pattern (a collector's walk, a robot that
+# turns when it bumps) when at least BLOCK_TURN_SHARE of the confident moving pairs right after
+# its no-motion pairs are turns (at least BLOCK_MIN of them; a video of a walker who pauses
+# does not); then the unsure forward labels right after its no-motion pairs become the better turn.
+BLOCK_MIN = 5
+BLOCK_TURN_SHARE = 0.9
+BLOCK_SURE = 0.8
 MIN_VOTES = 2.0  # below this total vote weight the video is taken to contain no turns
 MIN_OVERLAP = 0.15
 CENTRE_TOLERANCE = 0.05  # fraction of width: residual sideways flow at the centre a right hypothesis may leave
@@ -484,6 +492,7 @@ def label_pairs(frames: list[np.ndarray], scorer, static_frames: list[np.ndarray
     actions, confidence, tau = decide(errors, static)
     if turns is not None:
         calib.update(relabel_slides(actions, confidence, errors, tau, turn_flows, turns, width, frames[0].shape[0]))
+        calib.update(relabel_after_blocks(actions, confidence, errors, static, tau))
     calib["temperature"] = round(tau, 4)
     calib["exposure_jitter"] = round(jitter, 4)
     calib["exposure_matched"] = bool(getattr(scorer, "exposure", False))
@@ -491,6 +500,30 @@ def label_pairs(frames: list[np.ndarray], scorer, static_frames: list[np.ndarray
 
 
 HYPOTHESIS_ACTIONS = np.array([Action.MOVE_FORWARD, Action.TURN_LEFT, Action.TURN_RIGHT], dtype=np.int64)
+
+
+def relabel_after_blocks(actions: np.ndarray, confidence: np.ndarray, errors: np.ndarray, static: np.ndarray,
+                         tau: float) -> dict[str, Any]:
+    """Where the video turns after it is blocked (see BLOCK_TURN_SHARE), relabel in place the
+    unsure MoveForward labels of the first moving pair after each no-motion pair as the better
+    turn. Facing the wall it bumped into, a turn slides a near, plain wall sideways, which a zoom
+    plus a little flow explains about as well. Confidence: the turn's softmax weight."""
+    after = np.flatnonzero(static[:-1] & ~static[1:]) + 1
+    scored = after[np.isfinite(errors[after, 1:]).any(axis=1)] if len(after) else after
+    sure = scored[confidence[scored] >= BLOCK_SURE]
+    share = float((actions[sure] != Action.MOVE_FORWARD).mean()) if len(sure) else 0.0
+    info = {"turns_after_blocks": round(share, 4), "block_turns_relabelled": 0}
+    if len(sure) < BLOCK_MIN or share < BLOCK_TURN_SHARE:
+        return info
+    unsure = scored[(actions[scored] == Action.MOVE_FORWARD) & (confidence[scored] < BLOCK_SURE)]
+    for t in unsure:
+        e = np.where(np.isfinite(errors[t]), errors[t], np.inf)
+        k = 1 + int(np.argmin(e[1:]))
+        p = np.exp(-(e - e.min()) / tau)
+        actions[t] = HYPOTHESIS_ACTIONS[k]
+        confidence[t] = float(p[k] / p.sum())
+    info["block_turns_relabelled"] = len(unsure)
+    return info
 
 
 def relabel_slides(actions: np.ndarray, confidence: np.ndarray, errors: np.ndarray, tau: float, turn_flows: dict,
