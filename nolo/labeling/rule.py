@@ -502,6 +502,14 @@ def label_pairs(frames: list[np.ndarray], scorer, static_frames: list[np.ndarray
 HYPOTHESIS_ACTIONS = np.array([Action.MOVE_FORWARD, Action.TURN_LEFT, Action.TURN_RIGHT], dtype=np.int64)
 
 
+def hypothesis_weights(errors: np.ndarray, tau: float) -> np.ndarray:
+    """Softmax weights (..., 3) of the forward / left / right hypotheses from their residuals
+    (nan: not scored, weight 0) at temperature tau; what `decide` calls a label's confidence."""
+    e = np.where(np.isfinite(errors), errors, np.inf)
+    p = np.exp(-(e - e.min(axis=-1, keepdims=True)) / tau)
+    return p / p.sum(axis=-1, keepdims=True)
+
+
 def relabel_after_blocks(actions: np.ndarray, confidence: np.ndarray, errors: np.ndarray, static: np.ndarray,
                          tau: float) -> dict[str, Any]:
     """Where the video turns after it is blocked (see BLOCK_TURN_SHARE), relabel in place the
@@ -509,7 +517,7 @@ def relabel_after_blocks(actions: np.ndarray, confidence: np.ndarray, errors: np
     turn. Facing the wall it bumped into, a turn slides a near, plain wall sideways, which a zoom
     plus a little flow explains about as well. Confidence: the turn's softmax weight."""
     after = np.flatnonzero(static[:-1] & ~static[1:]) + 1
-    scored = after[np.isfinite(errors[after, 1:]).any(axis=1)] if len(after) else after
+    scored = after[np.isfinite(errors[after, 1:]).any(axis=1)]
     sure = scored[confidence[scored] >= BLOCK_SURE]
     share = float((actions[sure] != Action.MOVE_FORWARD).mean()) if len(sure) else 0.0
     info = {"turns_after_blocks": round(share, 4), "block_turns_relabelled": 0}
@@ -517,11 +525,10 @@ def relabel_after_blocks(actions: np.ndarray, confidence: np.ndarray, errors: np
         return info
     unsure = scored[(actions[scored] == Action.MOVE_FORWARD) & (confidence[scored] < BLOCK_SURE)]
     for t in unsure:
-        e = np.where(np.isfinite(errors[t]), errors[t], np.inf)
-        k = 1 + int(np.argmin(e[1:]))
-        p = np.exp(-(e - e.min()) / tau)
+        p = hypothesis_weights(errors[t], tau)
+        k = 1 + int(np.argmax(p[1:]))
         actions[t] = HYPOTHESIS_ACTIONS[k]
-        confidence[t] = float(p[k] / p.sum())
+        confidence[t] = float(p[k])
     info["block_turns_relabelled"] = len(unsure)
     return info
 
@@ -540,7 +547,7 @@ def relabel_slides(actions: np.ndarray, confidence: np.ndarray, errors: np.ndarr
     rot = {}
     for t in turned:
         k = int(actions[t]) - 1
-        flow = turn_flows[t][k] if k < len(turn_flows[t]) else None
+        flow = turn_flows[t][k]  # None where the hypothesis could not be scored
         if flow is not None:
             rot[t] = parallax_fit(displacement(*turns[k], flow[0], width, height), flow[1])["rot"] * 48.0 / width
     if len(rot) < 8:  # too few turns to say what a turn leaves
@@ -549,10 +556,8 @@ def relabel_slides(actions: np.ndarray, confidence: np.ndarray, errors: np.ndarr
     slid = [t for t, r in rot.items() if r > SLIDE_ROTATION * median
             and errors[t, 0] < SLIDE_FORWARD * errors[t, int(actions[t])]]
     for t in slid:
-        e = np.where(np.isfinite(errors[t]), errors[t], np.inf)
-        p = np.exp(-(e - e.min()) / tau)
         actions[t] = Action.MOVE_FORWARD
-        confidence[t] = float(p[0] / p.sum())
+        confidence[t] = float(hypothesis_weights(errors[t], tau)[0])
     return {"turn_rotation_residual": round(median, 4), "slides_relabelled": len(slid)}
 
 
@@ -572,9 +577,7 @@ def decide(errors: np.ndarray, static: np.ndarray) -> tuple[np.ndarray, np.ndarr
     actions = np.full(n, int(Action.MOVE_FORWARD), dtype=np.int64)
     confidence = np.ones(n, dtype=np.float32)
     if moving.any():
-        z = -(e[moving] - best[moving, None]) / tau
-        p = np.exp(z)
-        p /= p.sum(axis=1, keepdims=True)
+        p = hypothesis_weights(errors[moving], tau)
         k = p.argmax(axis=1)
         actions[moving] = HYPOTHESIS_ACTIONS[k]
         confidence[moving] = p[np.arange(len(k)), k]
