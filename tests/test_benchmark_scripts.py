@@ -18,6 +18,23 @@ def run_script(name, *args):
     return subprocess.run([sys.executable, str(BENCH / name), *map(str, args)], capture_output=True, text=True, timeout=300)
 
 
+def assert_one_line_error(out, message):
+    """The script failed with exactly one `error:` line naming what is wrong, and no traceback."""
+    errors = [line for line in out.stderr.splitlines() if "error:" in line]
+    assert out.returncode != 0 and "Traceback" not in out.stderr
+    assert len(errors) == 1 and message in errors[0]
+
+
+def load_probe(name):
+    """A probe script as a module, for its helper functions."""
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location(name.removesuffix(".py"), BENCH / name)
+    probe = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(probe)
+    return probe
+
+
 @pytest.fixture(scope="module")
 def tiny(tmp_path_factory):
     return make_tiny_run(tmp_path_factory)
@@ -105,20 +122,15 @@ def test_analysis_figures_refuses_a_missing_run_and_a_file_as_out(tiny, tmp_path
     run = tmp_path / "missing" if which == "run" else run_dir
     out = run_script("analysis_figures.py", root, "--run", f"r={run}", "--split", "train", "--goal-frame", "40",
                      "--out", a_file if which == "out" else tmp_path / "out")
-    errors = [line for line in out.stderr.splitlines() if "error:" in line]
-    assert out.returncode != 0 and "Traceback" not in out.stderr
-    assert len(errors) == 1 and message in errors[0]
+    assert_one_line_error(out, message)
 
 
 def test_localisation_replay_recovers_the_moves_of_a_recorded_path():
-    import importlib.util
     import math
 
     import numpy as np
 
-    spec = importlib.util.spec_from_file_location("localisation_replay", BENCH / "localisation_replay.py")
-    probe = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(probe)
+    probe = load_probe("localisation_replay.py")
     turn = math.radians(30)
     # forward, left, left, blocked forward (pose unchanged), right across the +-pi seam, forward
     path = [(0, 0, math.pi - turn / 2), (0.25, 0, math.pi - turn / 2), (0.25, 0, math.pi + turn / 2),
@@ -137,9 +149,7 @@ def test_localisation_replay_refuses_a_missing_or_pathless_results_file(tiny, ti
     if content is not None:
         results.write_text(content)
     out = run_script("localisation_replay.py", tiny_place_model, root, results)
-    errors = [line for line in out.stderr.splitlines() if "error:" in line]
-    assert out.returncode != 0 and "Traceback" not in out.stderr
-    assert len(errors) == 1 and message in errors[0]
+    assert_one_line_error(out, message)
 
 
 @pytest.mark.parametrize("args, message", [(["nowhere"], "dataset folder not found"),
@@ -148,17 +158,11 @@ def test_localisation_replay_refuses_a_missing_or_pathless_results_file(tiny, ti
 def test_view_retrieval_refuses_bad_arguments_in_one_line(tiny, args, message):
     root, _ = tiny
     out = run_script("view_retrieval.py", *[a.format(root=root) for a in args])
-    errors = [line for line in out.stderr.splitlines() if "error:" in line]
-    assert out.returncode != 0 and "Traceback" not in out.stderr
-    assert len(errors) == 1 and message in errors[0]
+    assert_one_line_error(out, message)
 
 
 def test_view_retrieval_poolings_keep_the_layout_only_where_asked():
-    import importlib.util
-
-    spec = importlib.util.spec_from_file_location("view_retrieval", BENCH / "view_retrieval.py")
-    probe = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(probe)
+    probe = load_probe("view_retrieval.py")
     fmap = torch.zeros(1, 3, 4, 4)
     fmap[0, 0, :2, :2] = 4.0  # one channel lit in the top-left quarter only
     mirrored = fmap.flip(-1)  # the same content in the top-right quarter
@@ -175,6 +179,4 @@ def test_view_retrieval_poolings_keep_the_layout_only_where_asked():
 def test_map_error_refuses_bad_variants_in_one_line(tiny, tiny_place_model, args, message):
     root, _ = tiny
     out = run_script("map_error.py", tiny_place_model, root, *args)
-    errors = [line for line in out.stderr.splitlines() if "error:" in line]
-    assert out.returncode != 0 and "Traceback" not in out.stderr
-    assert len(errors) == 1 and message in errors[0]
+    assert_one_line_error(out, message)
