@@ -36,7 +36,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--threads", type=int, default=1, help="torch threads (1: one core)")
     ap.add_argument("--set", nargs="*", default=[], metavar="KEY=VALUE", help="navigator options (NavigatorConfig fields)")
     args = ap.parse_args(argv)
-    options = dict(kv.split("=", 1) for kv in args.set if "=" in kv)
+    from nolo.evaluation.methods import _value  # JSON values, as method specs: true / false, numbers
+
+    options = {k: _value(v) for k, v in (kv.split("=", 1) for kv in args.set if "=" in kv)}
     if len(options) != len(args.set):
         ap.error(f"--set takes KEY=VALUE pairs, got {args.set}")
     if not Path(args.place_model).is_file():
