@@ -33,7 +33,7 @@ from nolo.labeling import (
     video_labels_path,
 )
 from nolo.labeling.rule import DenseScorer
-from tests.helpers.camera_motion import F, L, R, SyntheticCamera, render_miniworld, synthetic_walk, texture
+from tests.helpers.camera_motion import F, L, R, SyntheticCamera, momentum_walk, render_miniworld, synthetic_walk, texture
 
 
 @pytest.fixture(scope="module")
@@ -408,7 +408,7 @@ def test_after_a_block_an_unsure_forward_is_a_turn_where_the_video_turns_after_b
     errors, static, actions, confidence, tau = _block_walk("turn")
     assert actions[-1] == Action.MOVE_FORWARD and confidence[-1] < 0.8  # the close call, before
     info = relabel_after_blocks(actions, confidence, errors, static, tau)
-    assert info == {"turns_after_blocks": 1.0, "block_turns_relabelled": 1}
+    assert info == {"turns_after_blocks": 1.0, "block_turns_relabelled": 1, "unseen_turns": 0}
     assert actions[-1] == Action.TURN_LEFT and confidence[-1] < 0.8
     assert (actions[0::3] == Action.MOVE_FORWARD).all()  # the forward steps before each block are left alone
 
@@ -424,3 +424,93 @@ def test_a_walker_who_pauses_keeps_the_forward_steps_after_the_pauses():
     # too few blocks to say what the video does after one: nothing changes either
     errors, static, actions, confidence, tau = _block_walk("turn", n_blocks=3)
     assert relabel_after_blocks(actions, confidence, errors, static, tau)["block_turns_relabelled"] == 0
+
+
+@pytest.mark.parametrize("seed", [2, 3])
+def test_momentum_residues_are_forward_and_turns_get_their_own_size(seed, monkeypatch):
+    # Each step carries 35 % of the previous command: a turn spills 10.5 of its 30 degrees into the
+    # next (forward) pair, and a turn right after a forward move rotates by 19.5 only. With one turn
+    # size per video the residues read as turns and the full turns as forward moves.
+    from nolo.labeling import rule
+
+    frames, actions, _ = momentum_walk(150, seed=seed, momentum=0.35)
+    labels = label_video(frames, "dis")
+    cal = labels.info["calibration"]
+    f = 0.5 / math.tan(math.radians(85.0) / 2)
+    assert abs(cal["momentum_residue"] - f * math.tan(math.radians(10.5))) < 0.03  # the residue's image shift
+    assert cal["residues_relabelled"] > 0 and cal["turn_range"][0] > cal["momentum_residue"]
+    assert np.mean(labels.actions == actions) >= 0.97
+    # The same walk without momentum detection (the residues never make a share of the runs)
+    monkeypatch.setattr(rule, "RESIDUE_RUN_SHARE", 1.01)
+    monkeypatch.setattr(rule, "RESIDUE_SHARE", 1.01)
+    plain = label_video(frames, "dis")
+    assert "momentum_residue" not in plain.info["calibration"]
+    assert np.mean(plain.actions == actions) <= 0.93
+
+
+def test_walks_without_momentum_keep_one_turn_size():
+    for frames, actions in (momentum_walk(120, seed=3, momentum=0.0)[:2], synthetic_walk(120, size=96, seed=4)[:2]):
+        labels = label_video(frames, "dis")
+        cal = labels.info["calibration"]
+        assert "momentum_residue" not in cal and "turn_range" not in cal and cal["residues_after_runs"] < 0.3
+        assert np.mean(labels.actions == actions) >= 0.97
+
+
+def _static_walk(block: int, extra: int):
+    """Errors, no-motion flags and labels of a walk whose blocked moves span `block` no-motion
+    pairs each, then turn left; the last block's run is `extra` pairs longer (a turn in front of a
+    plain wall that a codec froze) before the visible right turn that follows it."""
+    from nolo.labeling.rule import decide
+
+    rows, static = [], []
+    for _ in range(8):
+        rows += [[0.3, 2.0, 2.0]] + [[np.nan] * 3] * block + [[2.0, 0.3, 2.0]]
+        static += [False] + [True] * block + [False]
+    rows += [[0.3, 2.0, 2.0]] + [[np.nan] * 3] * (block + extra) + [[2.0, 2.0, 0.3], [0.3, 2.0, 2.0]]
+    static += [False] + [True] * (block + extra) + [False, False]
+    errors, static = np.array(rows), np.array(static)
+    return (errors, static, *decide(errors, static))
+
+
+def test_no_motion_beyond_a_block_is_the_turn_that_follows_it():
+    from nolo.labeling.rule import relabel_after_blocks
+
+    errors, static, actions, confidence, tau = _static_walk(block=1, extra=2)
+    info = relabel_after_blocks(actions, confidence, errors, static, tau)
+    assert info["unseen_turns"] == 2
+    last = np.flatnonzero(static)[-3:]  # the block, then the two frozen turns
+    assert actions[last[0]] == Action.MOVE_FORWARD and (actions[last[1:]] == Action.TURN_RIGHT).all()
+    assert (confidence[last[1:]] == 0.5).all()
+    # Two frames per step: every block spans two no-motion pairs, and they stay forward moves.
+    errors, static, actions, confidence, tau = _static_walk(block=2, extra=0)
+    assert relabel_after_blocks(actions, confidence, errors, static, tau)["unseen_turns"] == 0
+    assert (actions[static] == Action.MOVE_FORWARD).all()
+
+
+def test_forward_share_tells_a_slide_along_a_wall_from_a_turn():
+    # A sideways step leaves the far end of the room where it was, so the forward hypothesis
+    # explains most of the view better than a turn; after a real turn it explains little.
+    import cv2
+
+    from nolo.labeling.rule import forward_share
+
+    def grey(frame):
+        return cv2.resize(cv2.cvtColor(frame, cv2.COLOR_RGB2GRAY), (48, 48), interpolation=cv2.INTER_AREA)
+
+    c = 0.5 / math.tan(math.radians(42.5)) * math.tan(math.radians(30))  # a 30 degree turn at 85 degrees
+    for seed in range(3):
+        cam = SyntheticCamera(96, 85.0, seed)
+        cam.pos, cam.heading = np.array([-2.0, 0.3 * seed - 0.5]), 0.5
+        a, side = grey(cam.frame()), 0.25 * np.array([math.sin(0.5), math.cos(0.5)])
+        cam.pos = cam.pos + side
+        slide = grey(cam.frame())
+        cam.pos, cam.heading = cam.pos - side, 0.5 - math.radians(30)
+        turn = grey(cam.frame())
+        shares = []
+        for b in (slide, turn):
+            scorer = DenseScorer(DISBackend())
+            state = scorer.prepare(a, b)
+            e = scorer.errors(state, [("shift", c), ("shift", -c)])
+            scorer.errors(state, [("shift", c if e[0] <= e[1] else -c)])
+            shares.append(forward_share(scorer, state, scorer.last_flows[0], 1.0))
+        assert shares[0] > 0.7 and shares[1] < 0.45, shares

@@ -23,6 +23,11 @@ flow left after it) is fitted with a pure rotation (`parallax_fit`), and the lar
 rotation-dominated voters is the turn when it holds a fair share of them and the top mode's shift
 explains its voters clearly worse (else it is a texture alias). Pairs whose frames are (almost) identical are blocked forward moves
 and are labelled MOVE_FORWARD with confidence 1.
+
+After the decision, per-video patterns correct what single pairs cannot show: turns that carry
+momentum (each pair then gets its own turn size, and the rotation a turn leaves in the next pair
+goes to that pair's forward move), slides along walls (turns that moved with parallax), unsure
+forward moves right after a block in a video that turns after blocks, and turns a codec froze.
 """
 
 from __future__ import annotations
@@ -74,14 +79,29 @@ YAW_SHIFT_SCALES = np.arange(0.70, 1.051, 0.05)
 # along a wall (a game engine's collision response), not a turn. Relabelled MoveForward.
 SLIDE_ROTATION = 2.0
 SLIDE_FORWARD = 1.5
+# ... or where the forward move explains more than SLIDE_SHARE of the pair's textured pixels better
+# than the turn does (a slide leaves the far end of the view where it was; a turn moves all of it)
+# and a pure rotation explains the whole motion SLIDE_SHARE_ROTATION times worse than the median turn.
+SLIDE_SHARE = 0.35
+SLIDE_SHARE_ROTATION = 1.2
 # A blocked forward move leaves the frame unchanged; trying forward again stays blocked, so the
 # moving pair after it is a turn. A video follows that pattern (a collector's walk, a robot that
 # turns when it bumps) when at least BLOCK_TURN_SHARE of the confident moving pairs right after
 # its no-motion pairs are turns (at least BLOCK_MIN of them; a video of a walker who pauses
 # does not); then the unsure forward labels right after its no-motion pairs become the better turn.
 BLOCK_MIN = 5
-BLOCK_TURN_SHARE = 0.9
+BLOCK_TURN_SHARE = 0.8
 BLOCK_SURE = 0.8
+# A video's turns carry momentum when its top rotation mode is their residue (see RESIDUE_SHARE)
+# or when at least RESIDUE_RUN_SHARE of its runs of turns (at least RESIDUE_RUNS runs) end in a
+# rotation of the same sign under RESIDUE_RATIO of the run's turns (see momentum_from_runs; turn
+# sizes measured from TURN_RANGE_FROM x the calibrated turn). Its turns then get a size per pair,
+# and the residues right after a turn are relabelled MoveForward.
+TURN_RANGE_FROM = 0.5
+RESIDUE_RATIO = 0.5
+RESIDUE_GAIN = 0.7
+RESIDUE_RUNS = 5
+RESIDUE_RUN_SHARE = 0.6
 MIN_VOTES = 2.0  # below this total vote weight the video is taken to contain no turns
 MIN_OVERLAP = 0.15
 CENTRE_TOLERANCE = 0.05  # fraction of width: residual sideways flow at the centre a right hypothesis may leave
@@ -106,7 +126,7 @@ class DenseScorer:
         self._grid: dict[tuple[int, int], tuple[np.ndarray, np.ndarray]] = {}
         self._map_cache: dict[tuple, tuple] = {}
         self.exposure = False  # match the brightness per hypothesis (set per video by label_pairs)
-        self.last_flows: list = []  # the flow after each hypothesis of the last errors() call (None: not scored)
+        self.last_flows: list = []  # (flow, valid, residual) after each hypothesis of the last errors() call (None: not scored)
 
     def grid(self, h: int, w: int):
         if (h, w) not in self._grid:
@@ -162,8 +182,9 @@ class DenseScorer:
             ok &= cv2.remap(valid.astype(np.uint8), fx, fy, cv2.INTER_NEAREST).astype(bool)
             if ok.mean() < MIN_OVERLAP:
                 continue
-            self.last_flows[i] = (f, ok)
-            res = np.abs(back.astype(np.float32) - af)[ok]
+            full = np.abs(back.astype(np.float32) - af)
+            self.last_flows[i] = (f, ok, full)  # the flow, where it is valid, the per-pixel residual
+            res = full[ok]
             ta = tex[ok].mean()
             e = res.mean() / (ta + TEXTURE_FLOOR)
             # The residual is measured in the first frame only, so content that appears in the
@@ -325,6 +346,12 @@ def calibrate_turn_shift(scorer, states: list, e_forward: np.ndarray, width: int
                 if share < RESIDUE_SHARE:
                     jr = j
             if jr != j and rs[jr] >= MIN_VOTES / 2:
+                if jr > j:
+                    # The top mode is what momentum leaves of each turn in the next pair: it belongs
+                    # to the forward moves, and the turns vary in size (a turn after a forward move
+                    # rotates by less), from between the residue and the turn up (see label_pairs).
+                    mode_info["momentum_residue"] = round(float(grid[j]), 4)
+                    mode_info["turn_range"] = [round(math.sqrt(float(grid[j] * grid[jr])), 4), CALIB_SHIFTS[1]]
                 j = jr
     sel = slice(max(j - 1, 0), j + 2)
     c = float((grid[sel] * weights[sel]).sum() / max(weights[sel].sum(), 1e-9))
@@ -431,6 +458,107 @@ def turn_hypotheses(calib: dict[str, Any]) -> list[tuple[str, Any]]:
     return [("shift", c), ("shift", -c)]
 
 
+def _turn_maker(calib: dict[str, Any]):
+    """Turn hypotheses of any size with the video's turn model (its lens, or a pure shift)."""
+    left = turn_hypotheses(calib)[0]
+    if left[0] == "yaw":
+        return lambda s: ("yaw", (float(s), left[1][1], left[1][2]))
+    return lambda s: ("shift", float(s))
+
+
+def sized_turns(scorer, state, calib: dict[str, Any], width: int) -> list[tuple[str, Any]]:
+    """The (left, right) turn hypotheses of one pair of a video whose turns vary in size.
+
+    Partial turns and momentum (part of a turn lands in the next pair) give a video turns of
+    several sizes: each pair gets the turn of each sign in ``turn_range`` that lines its frames up
+    best on the warp alone (no flow: cheap)."""
+    lo, hi = calib["turn_range"]
+    shifts = np.arange(lo, hi + 1e-9, 2.0 / width)
+    make, n = _turn_maker(calib), len(shifts)
+    hyps = [make(s) for s in np.r_[shifts, -shifts]]
+    e = scorer.errors(state, hyps, refine=False)
+    e = np.where(np.isfinite(e), e, np.inf)
+    kl, kr = int(np.argmin(e[:n])), n + int(np.argmin(e[n:]))
+    left, right = turn_hypotheses(calib)
+    return [hyps[kl] if np.isfinite(e[kl]) else left, hyps[kr] if np.isfinite(e[kr]) else right]
+
+
+def relabel_residues(scorer, states: list, actions: np.ndarray, confidence: np.ndarray, errors: np.ndarray,
+                     tau: float, calib: dict[str, Any], width: int) -> dict[str, Any]:
+    """In a video whose turns carry momentum, relabel (in place, in order) as MoveForward the turns
+    that are what the previous turn left: right after a turn, a rotation of that turn's sign smaller
+    than the turn (searched by the pixel, with flow at the best) that explains the pair better
+    than its turns do. Only the pair after a turn can hold a residue, so a small turn after a
+    forward move stays a turn. Confidence: the forward hypothesis's softmax weight."""
+    # Between the residue and the turn (geometric mean): a turn right after a forward move still
+    # rotates by most of its angle.
+    split = math.sqrt(calib["momentum_residue"] * calib["turn_shift"])
+    small = np.arange(1.0 / width, split, 1.0 / width)
+    make = _turn_maker(calib)
+    done = 0
+    for t in range(1, len(actions)):
+        if states[t] is None or actions[t] == Action.MOVE_FORWARD or actions[t - 1] == Action.MOVE_FORWARD:
+            continue
+        if not len(small):
+            break
+        sign = 1.0 if actions[t - 1] == Action.TURN_LEFT else -1.0  # a left turn moves content right
+        hyps = [make(sign * s) for s in small]
+        e = scorer.errors(states[t], hyps, refine=False)
+        if not np.isfinite(e).any():
+            continue
+        r = scorer.errors(states[t], [hyps[int(np.nanargmin(e))]])[0]
+        if np.isfinite(r) and r < np.nanmin(errors[t, 1:]):
+            errors[t, 0] = min(errors[t, 0], r) if np.isfinite(errors[t, 0]) else r
+            actions[t] = Action.MOVE_FORWARD
+            confidence[t] = float(hypothesis_weights(errors[t], tau)[0])
+            done += 1
+    return {"residues_relabelled": done}
+
+
+def _turn_size(hyp) -> float:
+    return abs(hyp[1][0]) if hyp[0] == "yaw" else abs(hyp[1])
+
+
+def momentum_from_runs(scorer, states: list, actions: np.ndarray, turn_flows: dict, calib: dict[str, Any],
+                       width: int) -> dict[str, Any]:
+    """Whether a video's turns carry momentum, from its labels and each turn's own size.
+
+    A turn that carries momentum leaves a small rotation of the same sign in the next pair: that
+    pair is labelled a last, much smaller turn of the run (under RESIDUE_RATIO of the run's
+    largest), or, if labelled forward, a small same-sign shift (under RESIDUE_RATIO of the
+    run's last turn, searched by the pixel) explains it better than no motion does. Where at least
+    RESIDUE_RUN_SHARE of the video's runs of turns (at least RESIDUE_RUNS runs) end that way, the
+    video has momentum; the median size of those small rotations is returned as "residue"."""
+    turned = [t for t in turn_flows if actions[t] != Action.MOVE_FORWARD]
+    # The video has one turn size so far: measure each turn's own (on the warp alone: cheap).
+    probe = {**calib, "turn_range": [TURN_RANGE_FROM * calib["turn_shift"], CALIB_SHIFTS[1]]}
+    sizes = {t: _turn_size(sized_turns(scorer, states[t], probe, width)[int(actions[t]) - 1]) for t in turned}
+    runs, run = [], []
+    for t in range(len(actions) + 1):
+        if t in sizes and run and actions[t] == actions[run[-1]] and t == run[-1] + 1:
+            run.append(t)
+            continue
+        if run:
+            runs.append(run)
+        run = [t] if t in sizes else []
+    small = []
+    for r in runs:
+        sign = 1.0 if actions[r[0]] == Action.TURN_LEFT else -1.0  # TURN_LEFT: content moves right, +shift
+        if len(r) >= 2 and sizes[r[-1]] < RESIDUE_RATIO * max(sizes[t] for t in r[:-1]):
+            small.append(sizes[r[-1]])
+            continue
+        t = r[-1] + 1
+        if t >= len(states) or states[t] is None:
+            continue
+        shifts = [sign * x for x in np.arange(1.0, RESIDUE_RATIO * sizes[r[-1]] * width, 1.0) / width]
+        e = scorer.errors(states[t], [("zoom", FORWARD_ZOOMS[0])] + [("shift", x) for x in shifts])
+        if np.isfinite(e[1:]).any() and np.nanmin(e[1:]) < RESIDUE_GAIN * e[0]:
+            small.append(abs(shifts[int(np.nanargmin(e[1:]))]))
+    share = len(small) / len(runs) if runs else 0.0
+    found = len(runs) >= RESIDUE_RUNS and share >= RESIDUE_RUN_SHARE
+    return {"share": round(share, 3), "residue": round(float(np.median(small)), 4) if found else None}
+
+
 def static_flags(frames: list[np.ndarray]) -> np.ndarray:
     """(N-1,) bool: adjacent grey frames that are (almost) the same picture (a blocked move)."""
     # Raw frames, no exposure matching: a turn in front of a blank wall changes little but the
@@ -455,11 +583,16 @@ def label_pairs(frames: list[np.ndarray], scorer, static_frames: list[np.ndarray
     far = [("zoom", z) for z in FORWARD_ZOOMS[1:]]
     zoomed = np.zeros(n, dtype=bool)
 
+    best_zoom = np.full(n, FORWARD_ZOOMS[0])  # the zoom that explains each pair best (the slide test)
+
     def add_zooms(t: int) -> None:
         # The stronger zooms only matter where forward motion is not already the best explanation.
         if not zoomed[t]:
             e = np.r_[errors[t, 0], scorer.errors(states[t], far)]
-            errors[t, 0] = np.nanmin(e) if np.isfinite(e).any() else np.nan
+            if np.isfinite(e).any():
+                k = int(np.nanargmin(e))
+                errors[t, 0] = e[k]
+                best_zoom[t] = FORWARD_ZOOMS[k] if k else best_zoom[t]
             zoomed[t] = True
 
     means = np.array([float(f.mean()) for f in small])
@@ -480,18 +613,38 @@ def label_pairs(frames: list[np.ndarray], scorer, static_frames: list[np.ndarray
     e_fwd = np.where(zoomed, errors[:, 0], np.nan)
     calib = calibrate_turn_shift(scorer, states, e_fwd, width)
     turns = turn_hypotheses(calib) if calib["turn_shift"] is not None else None
-    turn_flows: dict[int, list] = {}  # pair: the flow left after each turn hypothesis (for the slide test)
-    for t in range(n):
-        if static[t]:
-            continue
-        if turns is not None:
-            errors[t, 1:] = scorer.errors(states[t], turns)
-            turn_flows[t] = list(getattr(scorer, "last_flows", [None, None]))
-        if not np.isfinite(errors[t, 0]) or np.nanmin(errors[t]) < errors[t, 0]:
-            add_zooms(t)
+    # pair: (its left and right turn hypotheses, the flow left after each) for the slide test
+    turn_flows: dict[int, tuple[list, list]] = {}
+
+    def score(pairs) -> None:
+        for t in pairs:
+            if turns is not None:
+                hyps = sized_turns(scorer, states[t], calib, width) if calib.get("turn_range") else turns
+                errors[t, 1:] = scorer.errors(states[t], hyps)
+                turn_flows[t] = (hyps, list(getattr(scorer, "last_flows", [None, None])))
+            if not np.isfinite(errors[t, 0]) or np.nanmin(errors[t]) < errors[t, 0]:
+                add_zooms(t)
+
+    moving = [t for t in range(n) if not static[t]]
+    score(moving)
     actions, confidence, tau = decide(errors, static)
+    if turns is not None and not calib.get("momentum_residue"):
+        # Momentum the calibration did not see (its residues were not among the candidates, or
+        # the video's turn and the turn after a forward move made one vote mode).
+        residue = momentum_from_runs(scorer, states, actions, turn_flows, calib, width)
+        calib["residues_after_runs"] = residue["share"]
+        if residue["residue"] is not None:
+            # Its turns vary in size, from between the residue and the turn up: score them again.
+            calib["momentum_residue"] = residue["residue"]
+            split = math.sqrt(residue["residue"] * calib["turn_shift"])
+            calib["turn_range"] = [round(split, 4), CALIB_SHIFTS[1]]
+            score(moving)
+            actions, confidence, tau = decide(errors, static)
+    if calib.get("momentum_residue"):
+        calib.update(relabel_residues(scorer, states, actions, confidence, errors, tau, calib, width))
     if turns is not None:
-        calib.update(relabel_slides(actions, confidence, errors, tau, turn_flows, turns, width, frames[0].shape[0]))
+        calib.update(relabel_slides(actions, confidence, errors, tau, turn_flows, width, frames[0].shape[0],
+                                    scorer=scorer, states=states, best_zoom=best_zoom))
         calib.update(relabel_after_blocks(actions, confidence, errors, static, tau))
     calib["temperature"] = round(tau, 4)
     calib["exposure_jitter"] = round(jitter, 4)
@@ -510,19 +663,34 @@ def hypothesis_weights(errors: np.ndarray, tau: float) -> np.ndarray:
     return p / p.sum(axis=-1, keepdims=True)
 
 
+def static_runs(static: np.ndarray) -> list[tuple[int, int]]:
+    """(first pair, length) of every run of no-motion pairs."""
+    edges = np.flatnonzero(np.diff(np.r_[0, static.astype(np.int8), 0]))
+    return [(int(a), int(b - a)) for a, b in zip(edges[::2], edges[1::2], strict=True)]
+
+
 def relabel_after_blocks(actions: np.ndarray, confidence: np.ndarray, errors: np.ndarray, static: np.ndarray,
                          tau: float) -> dict[str, Any]:
     """Where the video turns after it is blocked (see BLOCK_TURN_SHARE), relabel in place the
     unsure MoveForward labels of the first moving pair after each no-motion pair as the better
     turn. Facing the wall it bumped into, a turn slides a near, plain wall sideways, which a zoom
-    plus a little flow explains about as well. Confidence: the turn's softmax weight."""
-    after = np.flatnonzero(static[:-1] & ~static[1:]) + 1
-    scored = after[np.isfinite(errors[after, 1:]).any(axis=1)]
-    sure = scored[confidence[scored] >= BLOCK_SURE]
+    plus a little flow explains about as well. Confidence: the turn's softmax weight.
+
+    A blocked move spans as many no-motion pairs as the video has frames per step (the median
+    length of its no-motion runs); the pairs of a longer run beyond those are turns the picture did
+    not show (a codec repeating the frame of a turn in front of a plain wall), labelled as the turn
+    that follows the run, with confidence 0.5: the walk's pattern, not the pixels, says so."""
+    runs = static_runs(static)
+    block = int(np.median([n for _, n in runs])) if runs else 1
+    after = np.array([a + n for a, n in runs if a + n < len(static)], dtype=np.int64)
+    plain = np.array([a + n for a, n in runs if a + n < len(static) and n <= block], dtype=np.int64)
+    ok = lambda idx: idx[np.isfinite(errors[idx, 1:]).any(axis=1)]  # noqa: E731 - scored turns
+    sure = ok(plain)[confidence[ok(plain)] >= BLOCK_SURE]
     share = float((actions[sure] != Action.MOVE_FORWARD).mean()) if len(sure) else 0.0
-    info = {"turns_after_blocks": round(share, 4), "block_turns_relabelled": 0}
+    info = {"turns_after_blocks": round(share, 4), "block_turns_relabelled": 0, "unseen_turns": 0}
     if len(sure) < BLOCK_MIN or share < BLOCK_TURN_SHARE:
         return info
+    scored = ok(after)
     unsure = scored[(actions[scored] == Action.MOVE_FORWARD) & (confidence[scored] < BLOCK_SURE)]
     for t in unsure:
         p = hypothesis_weights(errors[t], tau)
@@ -530,31 +698,59 @@ def relabel_after_blocks(actions: np.ndarray, confidence: np.ndarray, errors: np
         actions[t] = HYPOTHESIS_ACTIONS[k]
         confidence[t] = float(p[k])
     info["block_turns_relabelled"] = len(unsure)
+    for a, n in runs:
+        nxt = a + n
+        if n > block and nxt < len(static) and actions[nxt] != Action.MOVE_FORWARD:
+            actions[a + block:nxt] = actions[nxt]
+            confidence[a + block:nxt] = 0.5
+            info["unseen_turns"] += n - block
     return info
 
 
+def forward_share(scorer, state, turn_flow: tuple, zoom: float) -> float:
+    """The share of a pair's textured pixels (above its median texture) that the forward move
+    (zoom + flow) explains better than its turn hypothesis (whose flow, valid mask and per-pixel
+    residual are ``turn_flow``). A turn moves the whole view, so the forward move wins few pixels;
+    a slide along a wall leaves the far end where it was, and forward wins those."""
+    scorer.errors(state, [("zoom", zoom)])
+    fwd = scorer.last_flows[0]
+    if fwd is None or turn_flow is None:
+        return 0.0
+    tex = state[3]
+    m = turn_flow[1] & fwd[1] & (tex > np.median(tex))
+    return float((fwd[2][m] < turn_flow[2][m]).mean()) if m.sum() >= 12 else 0.0
+
+
 def relabel_slides(actions: np.ndarray, confidence: np.ndarray, errors: np.ndarray, tau: float, turn_flows: dict,
-                   turns: list, width: int, height: int) -> dict[str, Any]:
+                   width: int, height: int, scorer=None, states=None, best_zoom=None) -> dict[str, Any]:
     """Relabel, in place, the turns that moved with parallax as MoveForward (see SLIDE_ROTATION).
 
     A turn's image motion is the same at every depth; a sideways slide along a wall moves the
     near wall more than the far end of the corridor, which the calibrated turn hypothesis plus
     a little flow can still line up photometrically. `parallax_fit` measures how far the whole
     motion is from a pure rotation; the video's own median over its turns says what a turn
-    leaves (flow noise, lens), so the test needs no threshold in pixels. A relabelled pair's
-    confidence is the forward hypothesis's softmax weight: it was a close call."""
+    leaves (flow noise, lens), so the test needs no threshold in pixels. A milder misfit counts
+    where the forward move also explains much of the view better (`forward_share`). A relabelled
+    pair's confidence is the forward hypothesis's softmax weight: it was a close call."""
     turned = [t for t in turn_flows if actions[t] != Action.MOVE_FORWARD]
     rot = {}
     for t in turned:
         k = int(actions[t]) - 1
-        flow = turn_flows[t][k]  # None where the hypothesis could not be scored
+        hyps, flows = turn_flows[t]
+        flow = flows[k]  # None where the hypothesis could not be scored
         if flow is not None:
-            rot[t] = parallax_fit(displacement(*turns[k], flow[0], width, height), flow[1])["rot"] * 48.0 / width
+            rot[t] = parallax_fit(displacement(*hyps[k], flow[0], width, height), flow[1])["rot"] * 48.0 / width
     if len(rot) < 8:  # too few turns to say what a turn leaves
         return {"slides_relabelled": 0}
     median = float(np.nanmedian(list(rot.values())))
-    slid = [t for t, r in rot.items() if r > SLIDE_ROTATION * median
-            and errors[t, 0] < SLIDE_FORWARD * errors[t, int(actions[t])]]
+    slid = []
+    for t, r in rot.items():
+        if errors[t, 0] >= SLIDE_FORWARD * errors[t, int(actions[t])]:
+            continue  # forward motion is no close second
+        if r > SLIDE_ROTATION * median or (r > SLIDE_SHARE_ROTATION * median and scorer is not None and
+                                           forward_share(scorer, states[t], turn_flows[t][1][int(actions[t]) - 1],
+                                                         float(best_zoom[t])) > SLIDE_SHARE):
+            slid.append(t)
     for t in slid:
         actions[t] = Action.MOVE_FORWARD
         confidence[t] = float(hypothesis_weights(errors[t], tau)[0])

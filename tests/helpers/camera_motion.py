@@ -91,20 +91,7 @@ def synthetic_walk(steps: int = 40, size: int = 96, fov_deg: float = 85.0, seed:
 
     Returns (frames (N, H, W, 3) uint8, actions (N-1,), blocked (N-1,)).
     """
-    rng = np.random.default_rng(seed)
-    cam = SyntheticCamera(size, fov_deg, seed)
-    cam.pos = np.array([rng.uniform(-1, 1), rng.uniform(-1, 1)])
-    cam.heading = rng.uniform(0, 2 * math.pi)
-    frames, actions, blocked, pending = [cam.frame()], [], [], []
-    while len(actions) < steps:
-        a = pending.pop() if pending else F
-        b = cam.step(a)
-        frames.append(cam.frame())
-        actions.append(a)
-        blocked.append(b)
-        if b:
-            pending = [int(rng.choice([L, R]))] * int(rng.choice([1, 2, 3]))
-    return np.stack(frames), np.array(actions), np.array(blocked)
+    return momentum_walk(steps, size, fov_deg, seed, momentum=0.0)
 
 
 # Rendered: forward into a wall (the last forwards are blocked), then turns both ways.
@@ -138,3 +125,32 @@ def render_miniworld(actions=RENDERED_ACTIONS, size: int = 96):
     finally:
         env.close()
     return np.stack(frames), np.array(blocked)
+
+
+def momentum_walk(steps: int = 120, size: int = 96, fov_deg: float = 85.0, seed: int = 0, momentum: float = 0.35):
+    """synthetic_walk's rule with momentum: each step moves by (1 - momentum) of its own command
+    and `momentum` of the previous one, so a turn spills 10.5 of its 30 degrees into the next
+    (forward) pair and a turn right after a forward move rotates by 19.5 only. The true actions
+    are the commands. Returns (frames, actions, blocked) like synthetic_walk."""
+    rng = np.random.default_rng(seed)
+    cam = SyntheticCamera(size, fov_deg, seed)
+    cam.pos = np.array([rng.uniform(-1, 1), rng.uniform(-1, 1)])
+    cam.heading = rng.uniform(0, 2 * math.pi)
+    frames, actions, blocked, pending = [cam.frame()], [], [], []
+    prev = np.zeros(2)  # the last command: (metres forward, radians to the left)
+    while len(actions) < steps:
+        a = pending.pop() if pending else F
+        cmd = np.array([0.25, 0.0]) if a == F else np.array([0.0, math.radians(30) * (1 if a == L else -1)])
+        move = (1 - momentum) * cmd + momentum * prev
+        cam.heading += move[1]
+        new = cam.pos + move[0] * np.array([math.cos(cam.heading), -math.sin(cam.heading)])
+        b = bool(a == F and np.abs(new).max() > cam.HALF - 0.5)
+        if np.abs(new).max() <= cam.HALF - 0.5:
+            cam.pos = new
+        prev = cmd
+        frames.append(cam.frame())
+        actions.append(a)
+        blocked.append(b)
+        if b:
+            pending = [int(rng.choice([L, R]))] * int(rng.choice([1, 2, 3]))
+    return np.stack(frames), np.array(actions), np.array(blocked)
