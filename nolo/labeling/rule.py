@@ -101,7 +101,7 @@ TURN_RANGE_FROM = 0.5
 RESIDUE_RATIO = 0.5
 RESIDUE_GAIN = 0.7
 RESIDUE_RUNS = 5
-RESIDUE_RUN_SHARE = 0.6
+RESIDUE_RUN_SHARE = 0.5
 MIN_VOTES = 2.0  # below this total vote weight the video is taken to contain no turns
 MIN_OVERLAP = 0.15
 CENTRE_TOLERANCE = 0.05  # fraction of width: residual sideways flow at the centre a right hypothesis may leave
@@ -179,8 +179,8 @@ class DenseScorer:
             back = cv2.remap(bw, fx, fy, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
             ok = valid & (fx >= 0) & (fx <= w - 1) & (fy >= 0) & (fy <= h - 1)
             # Where the pre-warp reached outside the frame, the pixel has no partner in b.
-            ok &= cv2.remap(valid.astype(np.uint8), fx, fy, cv2.INTER_NEAREST).astype(bool)
-            if ok.mean() < MIN_OVERLAP:
+            ok &= cv2.remap(valid8, fx, fy, cv2.INTER_NEAREST).astype(bool)
+            if np.count_nonzero(ok) < MIN_OVERLAP * ok.size:
                 continue
             full = np.abs(back.astype(np.float32) - af)
             self.last_flows[i] = (f, ok, full)  # the flow, where it is valid, the per-pixel residual
@@ -232,14 +232,13 @@ def hypothesis_map(kind: str, p, x: np.ndarray, y: np.ndarray, w: int, h: int) -
 
 def _yaw_angle(c: float, fr: float, pitch: float) -> float:
     """The yaw that moves the image centre by c (fraction of width) for focal fr and the pitch."""
-    cp2, sp2 = math.cos(pitch) ** 2, math.sin(pitch) ** 2
-    target = abs(c)
-    lo, hi = 0.0, math.radians(89.0)
-    for _ in range(40):  # the centre's displacement grows monotonically with the angle
-        mid = (lo + hi) / 2
-        disp = fr * math.cos(pitch) * math.sin(mid) / (sp2 + cp2 * math.cos(mid))
-        lo, hi = (mid, hi) if disp < target else (lo, mid)
-    return math.copysign((lo + hi) / 2, c)
+    # The centre moves by fr cos(p) sin(t) / (sin(p)^2 + cos(p)^2 cos(t)) = |c|, i.e.
+    # a sin(t) - b cos(t) = d with a = fr cos(p), b = |c| cos(p)^2, d = |c| sin(p)^2.
+    cp, sp, target = math.cos(pitch), math.sin(pitch), abs(c)
+    a, b, d = fr * cp, target * cp * cp, target * sp * sp
+    r = math.hypot(a, b)
+    th = math.atan2(b, a) + math.asin(min(d / r, 1.0))
+    return math.copysign(min(th, math.radians(89.0)), c)
 
 
 def _texture(img: np.ndarray) -> np.ndarray:
@@ -267,7 +266,7 @@ def match_exposure(a: np.ndarray, b: np.ndarray, mask: np.ndarray | None = None)
         return b
     # A gain only (what an exposure change is): matching the contrast as well would stretch the
     # noise of a blank wall into texture.
-    g = float(np.clip(ma / mb, 0.6, 1.6))
+    g = min(max(ma / mb, 0.6), 1.6)
     return cv2.convertScaleAbs(b, alpha=g)
 
 
@@ -466,21 +465,32 @@ def _turn_maker(calib: dict[str, Any]):
     return lambda s: ("shift", float(s))
 
 
-def sized_turns(scorer, state, calib: dict[str, Any], width: int) -> list[tuple[str, Any]]:
+def sized_turns(scorer, state, calib: dict[str, Any], width: int, signs=(1.0, -1.0)) -> list[tuple[str, Any]]:
     """The (left, right) turn hypotheses of one pair of a video whose turns vary in size.
 
     Partial turns and momentum (part of a turn lands in the next pair) give a video turns of
     several sizes: each pair gets the turn of each sign in ``turn_range`` that lines its frames up
-    best on the warp alone (no flow: cheap)."""
+    best on the warp alone (no flow: cheap). ``signs``: the turn directions wanted (+1 left)."""
     lo, hi = calib["turn_range"]
-    shifts = np.arange(lo, hi + 1e-9, 2.0 / width)
-    make, n = _turn_maker(calib), len(shifts)
-    hyps = [make(s) for s in np.r_[shifts, -shifts]]
-    e = scorer.errors(state, hyps, refine=False)
-    e = np.where(np.isfinite(e), e, np.inf)
-    kl, kr = int(np.argmin(e[:n])), n + int(np.argmin(e[n:]))
-    left, right = turn_hypotheses(calib)
-    return [hyps[kl] if np.isfinite(e[kl]) else left, hyps[kr] if np.isfinite(e[kr]) else right]
+    step = 2.0 / width
+    shifts = np.arange(lo, hi + 1e-9, step)
+    make, fallback = _turn_maker(calib), dict(zip((1.0, -1.0), turn_hypotheses(calib), strict=True))
+    out = []
+    for sign in signs:
+        # Every other grid point, then the two beside the best (the residual is smooth in the size).
+        coarse = shifts[::2]
+        e = scorer.errors(state, [make(sign * s) for s in coarse], refine=False)
+        if not np.isfinite(e).any():
+            out.append(fallback[sign])
+            continue
+        best = float(coarse[int(np.nanargmin(e))])
+        near = [s for s in (best - step, best + step) if lo - 1e-9 <= s <= hi + 1e-9]
+        e2 = scorer.errors(state, [make(sign * s) for s in near], refine=False) if near else np.zeros(0)
+        cands = [best, *near]
+        errs = np.r_[np.nanmin(e), e2]
+        errs = np.where(np.isfinite(errs), errs, np.inf)
+        out.append(make(sign * cands[int(np.argmin(errs))]))
+    return out
 
 
 def relabel_residues(scorer, states: list, actions: np.ndarray, confidence: np.ndarray, errors: np.ndarray,
@@ -532,7 +542,8 @@ def momentum_from_runs(scorer, states: list, actions: np.ndarray, turn_flows: di
     turned = [t for t in turn_flows if actions[t] != Action.MOVE_FORWARD]
     # The video has one turn size so far: measure each turn's own (on the warp alone: cheap).
     probe = {**calib, "turn_range": [TURN_RANGE_FROM * calib["turn_shift"], CALIB_SHIFTS[1]]}
-    sizes = {t: _turn_size(sized_turns(scorer, states[t], probe, width)[int(actions[t]) - 1]) for t in turned}
+    sign = {t: 1.0 if actions[t] == Action.TURN_LEFT else -1.0 for t in turned}  # a left turn moves content right
+    sizes = {t: _turn_size(sized_turns(scorer, states[t], probe, width, (sign[t],))[0]) for t in turned}
     runs, run = [], []
     for t in range(len(actions) + 1):
         if t in sizes and run and actions[t] == actions[run[-1]] and t == run[-1] + 1:
@@ -551,9 +562,15 @@ def momentum_from_runs(scorer, states: list, actions: np.ndarray, turn_flows: di
         if t >= len(states) or states[t] is None:
             continue
         shifts = [sign * x for x in np.arange(1.0, RESIDUE_RATIO * sizes[r[-1]] * width, 1.0) / width]
-        e = scorer.errors(states[t], [("zoom", FORWARD_ZOOMS[0])] + [("shift", x) for x in shifts])
-        if np.isfinite(e[1:]).any() and np.nanmin(e[1:]) < RESIDUE_GAIN * e[0]:
-            small.append(abs(shifts[int(np.nanargmin(e[1:]))]))
+        if not shifts:
+            continue
+        coarse = scorer.errors(states[t], [("shift", x) for x in shifts], refine=False)  # the warp alone
+        if not np.isfinite(coarse).any():
+            continue
+        best = shifts[int(np.nanargmin(coarse))]
+        e = scorer.errors(states[t], [("zoom", FORWARD_ZOOMS[0]), ("shift", best)])
+        if np.isfinite(e[1]) and e[1] < RESIDUE_GAIN * e[0]:
+            small.append(abs(best))
     share = len(small) / len(runs) if runs else 0.0
     found = len(runs) >= RESIDUE_RUNS and share >= RESIDUE_RUN_SHARE
     return {"share": round(share, 3), "residue": round(float(np.median(small)), 4) if found else None}
