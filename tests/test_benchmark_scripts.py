@@ -180,3 +180,11 @@ def test_map_error_refuses_bad_variants_in_one_line(tiny, tiny_place_model, args
     root, _ = tiny
     out = run_script("map_error.py", tiny_place_model, root, *args)
     assert_one_line_error(out, message)
+
+
+def test_camera_effects_refuses_a_negative_seed_offset_before_writing(tmp_path):
+    script = BENCH.parent / "engines" / "camera_effects.py"
+    out = subprocess.run([sys.executable, str(script), str(tmp_path / "out"), "--seed-offset", "-1"],
+                         capture_output=True, text=True, timeout=300)
+    assert_one_line_error(out, "--seed-offset must be >= 0")
+    assert not (tmp_path / "out").exists()

@@ -1,6 +1,6 @@
 """Real-camera effects, from seeds, on nolo's own videos and on MiniWorld rollouts (true actions kept).
 
-    .venv/bin/python benchmarks/engines/camera_effects.py OUT [--dataset data/apartments --scenes 2] [--steps 300]
+    .venv/bin/python benchmarks/engines/camera_effects.py OUT [--dataset data/apartments --scenes 2] [--steps 300] [--seed-offset 50]
 
 Bases: a MiniWorld ThreeRooms rollout at 224 px (and the same walk rendered with two frames per
 step), and the first frames of ``--scenes`` scenes of a collected dataset (their context video
@@ -122,8 +122,8 @@ def dropped(frames, actions, consistent, rng):
     return [frames[i] for i in idx], np.array(acts, np.int64), np.array(cons, bool)
 
 
-def miniworld_base(steps: int, substeps: int):
-    spec = Spec(f"miniworld-threerooms-224{'-fps2' if substeps == 2 else ''}", "miniworld", 224, 7, steps, "ThreeRooms",
+def miniworld_base(steps: int, substeps: int, seed_offset: int = 0):
+    spec = Spec(f"miniworld-threerooms-224{'-fps2' if substeps == 2 else ''}", "miniworld", 224, 7 + seed_offset, steps, "ThreeRooms",
                 fov=60.0, step=0.25, turn=30.0, substeps=substeps)
     frames, actions, motion, turns, blocked = render(spec)
     from make_engine_videos import consistency
@@ -132,13 +132,13 @@ def miniworld_base(steps: int, substeps: int):
     return frames, actions, consistency(actions, motion, np.asarray(turns), spec.step / substeps)
 
 
-def dataset_bases(root: str, n: int, steps: int):
+def dataset_bases(root: str, n: int, steps: int, offset: int = 0):
     from nolo.data import Dataset
     from nolo.data.video import read_video
 
     ds = Dataset(root)
     ids = ds.scene_ids()
-    pick = [ids[int(round(i * (len(ids) - 1) / max(n - 1, 1)))] for i in range(n)] if n else []
+    pick = [ids[(int(round(i * (len(ids) - 1) / max(n - 1, 1))) + offset) % len(ids)] for i in range(n)] if n else []
     for sid in pick:
         sc = ds.scene(sid)
         frames = list(read_video(sc.video_path)[: steps + 1])
@@ -164,16 +164,21 @@ def main(argv=None) -> int:
     ap.add_argument("--scenes", type=int, default=2)
     ap.add_argument("--steps", type=int, default=300)
     ap.add_argument("--effects", nargs="*", default=list(EFFECTS))
+    ap.add_argument("--seed-offset", type=int, default=0,
+                    help="held-out videos: the MiniWorld walk's and every effect's seed + N, the scenes N further on")
     args = ap.parse_args(argv)
+    if args.seed_offset < 0:
+        ap.error(f"--seed-offset must be >= 0, got {args.seed_offset}")
     from nolo.data.video import write_video
 
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    bases = [("miniworld-threerooms-224", *miniworld_base(args.steps, 1))]
+    off = args.seed_offset
+    bases = [("miniworld-threerooms-224", *miniworld_base(args.steps, 1, off))]
     if "fps2" in args.effects:
-        fps2 = miniworld_base(args.steps, 2)
+        fps2 = miniworld_base(args.steps, 2, off)
     if args.dataset and Path(args.dataset).is_dir():
-        bases += list(dataset_bases(args.dataset, args.scenes, args.steps))
+        bases += list(dataset_bases(args.dataset, args.scenes, args.steps, off))
     for k, (base, frames, actions, consistent) in enumerate(bases):
         for j, effect in enumerate(args.effects):
             t0 = time.perf_counter()
@@ -182,7 +187,7 @@ def main(argv=None) -> int:
                     continue  # a collected video has no frames between its steps
                 f2, a2, c2, crf = fps2[0], fps2[1], fps2[2], 18
             else:
-                f2, a2, c2, crf = apply(effect, list(frames), actions, consistent, seed=1000 * k + j)
+                f2, a2, c2, crf = apply(effect, list(frames), actions, consistent, seed=1000 * k + j + 100 * off)
             name = f"{base}--{effect}"
             write_video(out / f"{name}.mp4", f2, crf=crf)
             np.savez(out / f"{name}.npz", actions=np.asarray(a2, np.int64), consistent=np.asarray(c2, bool))
