@@ -725,7 +725,7 @@ def relabel_after_blocks(actions: np.ndarray, confidence: np.ndarray, errors: np
 
 
 def forward_share(scorer, state, turn_flow: tuple, zoom: float) -> float:
-    """The share of a pair's textured pixels (above its median texture) that the forward move
+    """The share of a pair's textured pixels (above its median texture, changed between the frames) that the forward move
     (zoom + flow) explains better than its turn hypothesis (whose flow, valid mask and per-pixel
     residual are ``turn_flow``). A turn moves the whole view, so the forward move wins few pixels;
     a slide along a wall leaves the far end where it was, and forward wins those."""
@@ -733,8 +733,10 @@ def forward_share(scorer, state, turn_flow: tuple, zoom: float) -> float:
     fwd = scorer.last_flows[0]
     if fwd is None or turn_flow is None:
         return 0.0
-    tex = state[3]
-    m = turn_flow[1] & fwd[1] & (tex > np.median(tex))
+    a, b, _, tex = state
+    # Pixels the second frame repeats exactly say nothing about the motion: a codec's skipped
+    # blocks (at H.264 crf 42 a third of a turn's pixels), which would pass for a slide's far end.
+    m = turn_flow[1] & fwd[1] & (tex > np.median(tex)) & (a != b)
     return float((fwd[2][m] < turn_flow[2][m]).mean()) if m.sum() >= 12 else 0.0
 
 
