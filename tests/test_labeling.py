@@ -514,3 +514,10 @@ def test_forward_share_tells_a_slide_along_a_wall_from_a_turn():
             scorer.errors(state, [("shift", c if e[0] <= e[1] else -c)])
             shares.append(forward_share(scorer, state, scorer.last_flows[0], 1.0))
         assert shares[0] > 0.7 and shares[1] < 0.45, shares
+    # Pixels the second frame repeats exactly (a codec's skipped blocks) are no evidence of a
+    # slide: a repeated frame, which the forward move explains everywhere, has a share of 0.
+    scorer = DenseScorer(DISBackend())
+    state = scorer.prepare(a, a.copy())
+    scorer.errors(state, [("shift", c)])
+    assert scorer.last_flows[0] is not None
+    assert forward_share(scorer, state, scorer.last_flows[0], 1.0) == 0.0
