@@ -33,7 +33,16 @@ from nolo.labeling import (
     video_labels_path,
 )
 from nolo.labeling.rule import DenseScorer
-from tests.helpers.camera_motion import F, L, R, SyntheticCamera, momentum_walk, render_miniworld, synthetic_walk, texture
+from tests.helpers.camera_motion import (
+    F,
+    L,
+    R,
+    SyntheticCamera,
+    momentum_walk,
+    render_miniworld,
+    synthetic_walk,
+    texture,
+)
 
 
 @pytest.fixture(scope="module")

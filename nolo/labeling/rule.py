@@ -506,13 +506,10 @@ def relabel_residues(scorer, states: list, actions: np.ndarray, confidence: np.n
     small = np.arange(1.0 / width, split, 1.0 / width)
     make = _turn_maker(calib)
     done = 0
-    for t in range(1, len(actions)):
+    for t in range(1, len(actions) if len(small) else 0):
         if states[t] is None or actions[t] == Action.MOVE_FORWARD or actions[t - 1] == Action.MOVE_FORWARD:
             continue
-        if not len(small):
-            break
-        sign = 1.0 if actions[t - 1] == Action.TURN_LEFT else -1.0  # a left turn moves content right
-        hyps = [make(sign * s) for s in small]
+        hyps = [make(_shift_sign(actions[t - 1]) * s) for s in small]
         e = scorer.errors(states[t], hyps, refine=False)
         if not np.isfinite(e).any():
             continue
@@ -529,6 +526,11 @@ def _turn_size(hyp) -> float:
     return abs(hyp[1][0]) if hyp[0] == "yaw" else abs(hyp[1])
 
 
+def _shift_sign(action) -> float:
+    """The sign of a turn's image shift: a left turn moves the content right (+)."""
+    return 1.0 if action == Action.TURN_LEFT else -1.0
+
+
 def momentum_from_runs(scorer, states: list, actions: np.ndarray, turn_flows: dict, calib: dict[str, Any],
                        width: int) -> dict[str, Any]:
     """Whether a video's turns carry momentum, from its labels and each turn's own size.
@@ -542,8 +544,7 @@ def momentum_from_runs(scorer, states: list, actions: np.ndarray, turn_flows: di
     turned = [t for t in turn_flows if actions[t] != Action.MOVE_FORWARD]
     # The video has one turn size so far: measure each turn's own (on the warp alone: cheap).
     probe = {**calib, "turn_range": [TURN_RANGE_FROM * calib["turn_shift"], CALIB_SHIFTS[1]]}
-    sign = {t: 1.0 if actions[t] == Action.TURN_LEFT else -1.0 for t in turned}  # a left turn moves content right
-    sizes = {t: _turn_size(sized_turns(scorer, states[t], probe, width, (sign[t],))[0]) for t in turned}
+    sizes = {t: _turn_size(sized_turns(scorer, states[t], probe, width, (_shift_sign(actions[t]),))[0]) for t in turned}
     runs, run = [], []
     for t in range(len(actions) + 1):
         if t in sizes and run and actions[t] == actions[run[-1]] and t == run[-1] + 1:
@@ -554,7 +555,7 @@ def momentum_from_runs(scorer, states: list, actions: np.ndarray, turn_flows: di
         run = [t] if t in sizes else []
     small = []
     for r in runs:
-        sign = 1.0 if actions[r[0]] == Action.TURN_LEFT else -1.0  # TURN_LEFT: content moves right, +shift
+        sign = _shift_sign(actions[r[0]])
         if len(r) >= 2 and sizes[r[-1]] < RESIDUE_RATIO * max(sizes[t] for t in r[:-1]):
             small.append(sizes[r[-1]])
             continue
@@ -599,7 +600,6 @@ def label_pairs(frames: list[np.ndarray], scorer, static_frames: list[np.ndarray
     near = [("zoom", FORWARD_ZOOMS[0])]
     far = [("zoom", z) for z in FORWARD_ZOOMS[1:]]
     zoomed = np.zeros(n, dtype=bool)
-
     best_zoom = np.full(n, FORWARD_ZOOMS[0])  # the zoom that explains each pair best (the slide test)
 
     def add_zooms(t: int) -> None:
@@ -609,7 +609,7 @@ def label_pairs(frames: list[np.ndarray], scorer, static_frames: list[np.ndarray
             if np.isfinite(e).any():
                 k = int(np.nanargmin(e))
                 errors[t, 0] = e[k]
-                best_zoom[t] = FORWARD_ZOOMS[k] if k else best_zoom[t]
+                best_zoom[t] = FORWARD_ZOOMS[k]  # e[0] is the plain zoom, FORWARD_ZOOMS[0]
             zoomed[t] = True
 
     means = np.array([float(f.mean()) for f in small])
@@ -701,14 +701,16 @@ def relabel_after_blocks(actions: np.ndarray, confidence: np.ndarray, errors: np
     block = int(np.median([n for _, n in runs])) if runs else 1
     after = np.array([a + n for a, n in runs if a + n < len(static)], dtype=np.int64)
     plain = np.array([a + n for a, n in runs if a + n < len(static) and n <= block], dtype=np.int64)
-    ok = lambda idx: idx[np.isfinite(errors[idx, 1:]).any(axis=1)]  # noqa: E731 - scored turns
-    sure = ok(plain)[confidence[ok(plain)] >= BLOCK_SURE]
+    def scored(idx: np.ndarray) -> np.ndarray:  # the pairs whose turns could be scored
+        return idx[np.isfinite(errors[idx, 1:]).any(axis=1)]
+
+    sure = scored(plain)[confidence[scored(plain)] >= BLOCK_SURE]
     share = float((actions[sure] != Action.MOVE_FORWARD).mean()) if len(sure) else 0.0
     info = {"turns_after_blocks": round(share, 4), "block_turns_relabelled": 0, "unseen_turns": 0}
     if len(sure) < BLOCK_MIN or share < BLOCK_TURN_SHARE:
         return info
-    scored = ok(after)
-    unsure = scored[(actions[scored] == Action.MOVE_FORWARD) & (confidence[scored] < BLOCK_SURE)]
+    moved = scored(after)
+    unsure = moved[(actions[moved] == Action.MOVE_FORWARD) & (confidence[moved] < BLOCK_SURE)]
     for t in unsure:
         p = hypothesis_weights(errors[t], tau)
         k = 1 + int(np.argmax(p[1:]))
@@ -725,9 +727,9 @@ def relabel_after_blocks(actions: np.ndarray, confidence: np.ndarray, errors: np
 
 
 def forward_share(scorer, state, turn_flow: tuple, zoom: float) -> float:
-    """The share of a pair's textured pixels (above its median texture, changed between the frames) that the forward move
-    (zoom + flow) explains better than its turn hypothesis (whose flow, valid mask and per-pixel
-    residual are ``turn_flow``). A turn moves the whole view, so the forward move wins few pixels;
+    """The share of a pair's textured pixels (above its median texture, and changed between the
+    frames) that the forward move (zoom + flow) explains better than its turn hypothesis (whose
+    flow, valid mask and per-pixel residual are ``turn_flow``). A turn moves the whole view, so the forward move wins few pixels;
     a slide along a wall leaves the far end where it was, and forward wins those."""
     scorer.errors(state, [("zoom", zoom)])
     fwd = scorer.last_flows[0]
@@ -741,7 +743,7 @@ def forward_share(scorer, state, turn_flow: tuple, zoom: float) -> float:
 
 
 def relabel_slides(actions: np.ndarray, confidence: np.ndarray, errors: np.ndarray, tau: float, turn_flows: dict,
-                   width: int, height: int, scorer=None, states=None, best_zoom=None) -> dict[str, Any]:
+                   width: int, height: int, scorer, states: list, best_zoom: np.ndarray) -> dict[str, Any]:
     """Relabel, in place, the turns that moved with parallax as MoveForward (see SLIDE_ROTATION).
 
     A turn's image motion is the same at every depth; a sideways slide along a wall moves the
@@ -766,9 +768,8 @@ def relabel_slides(actions: np.ndarray, confidence: np.ndarray, errors: np.ndarr
     for t, r in rot.items():
         if errors[t, 0] >= SLIDE_FORWARD * errors[t, int(actions[t])]:
             continue  # forward motion is no close second
-        if r > SLIDE_ROTATION * median or (r > SLIDE_SHARE_ROTATION * median and scorer is not None and
-                                           forward_share(scorer, states[t], turn_flows[t][1][int(actions[t]) - 1],
-                                                         float(best_zoom[t])) > SLIDE_SHARE):
+        if r > SLIDE_ROTATION * median or (r > SLIDE_SHARE_ROTATION * median and forward_share(
+                scorer, states[t], turn_flows[t][1][int(actions[t]) - 1], float(best_zoom[t])) > SLIDE_SHARE):
             slid.append(t)
     for t in slid:
         actions[t] = Action.MOVE_FORWARD
