@@ -195,7 +195,7 @@ class DenseScorer:
             # Under the right hypothesis the flow left over at the image centre is ~0 (a turn is
             # a shift there, a forward step's focus of expansion is there). A wrong hypothesis
             # that the flow patched up photometrically leaves a sideways shift: penalise it.
-            m = float(np.median(f[:, c0:c1, 0])) / w
+            m = _median(f[:, c0:c1, 0]) / w
             out[i] = float(e * (1.0 + (m / CENTRE_TOLERANCE) ** 2))
         return out
 
@@ -239,6 +239,16 @@ def _yaw_angle(c: float, fr: float, pitch: float) -> float:
     r = math.hypot(a, b)
     th = math.atan2(b, a) + math.asin(min(d / r, 1.0))
     return math.copysign(min(th, math.radians(89.0)), c)
+
+
+def _median(x: np.ndarray) -> float:
+    """np.median of a finite array, without its per-call overhead (called for every hypothesis)."""
+    x = np.ravel(x)
+    k = x.size // 2
+    if x.size % 2:
+        return float(np.partition(x, k)[k])
+    part = np.partition(x, (k - 1, k))
+    return float((part[k - 1] + part[k]) / x.dtype.type(2))
 
 
 def _texture(img: np.ndarray) -> np.ndarray:
@@ -841,11 +851,11 @@ def parallax_fit(d: np.ndarray, ok: np.ndarray | None = None) -> dict[str, float
     av = np.stack([one, y * y, x * y, x, x * x * y], 1)
     cu = np.linalg.lstsq(au, u, rcond=None)[0]
     cv = np.linalg.lstsq(av, v, rcond=None)[0]
-    rot = float(np.median(np.hypot(u - au @ cu, v - av @ cv)))
+    rot = _median(np.hypot(u - au @ cu, v - av @ cv))
     # (p - e) x d = 0 for e = (ex, ey, ez) homogeneous: ez (x v - y u) - ex v + ey u = 0.
     a = np.stack([x * v - y * u, -v, u], 1)
     e = np.linalg.svd(a, full_matrices=False)[2][-1]
     dx, dy = x * e[0] - e[1], y * e[0] - e[2]
     n = np.hypot(dx, dy) + 1e-9
-    trans = float(np.median(np.abs(dx * v - dy * u) / n))
-    return {"rot": rot, "trans": trans, "shift": float(cu[0]), "mag": float(np.median(np.hypot(u, v)))}
+    trans = _median(np.abs(dx * v - dy * u) / n)
+    return {"rot": rot, "trans": trans, "shift": float(cu[0]), "mag": _median(np.hypot(u, v))}
