@@ -6,6 +6,7 @@ import json
 import math
 import pickle
 
+import cv2
 import numpy as np
 import pytest
 
@@ -160,6 +161,25 @@ def test_torch_weights_are_loaded_without_unpickling_code(tmp_path):
 
 
 # ----------------------------------------------------------------------------- the decision rule
+
+
+def test_exposure_matching_does_not_line_up_walls_of_different_greys():
+    # Plain walls of three greys; the second frame turned right by a quarter of the width and
+    # brighter (gain 1.2, offset 8, as a flickering light). With a free per-hypothesis gain, a
+    # large wrong shift that lays one plain wall over another wins; the pair's own gain must not.
+    rng = np.random.default_rng(0)
+    pano = np.full((48, 192), 200.0)
+    pano[:, 86:144], pano[:, 144:] = 120.0, 160.0
+    pano += cv2.GaussianBlur(rng.normal(0, 3, pano.shape), (0, 0), 1.5)
+    a = pano[:, 60:108].astype(np.uint8)
+    b = np.clip(pano[:, 72:120] * 1.2 + 8, 0, 255).astype(np.uint8)
+    scorer = DenseScorer(DISBackend())
+    scorer.exposure = True
+    state = scorer.prepare(a, b)
+    shifts = np.arange(0.08, 0.8 + 1e-9, 2 / 48)
+    e = scorer.errors(state, [("shift", -s) for s in shifts] + [("shift", s) for s in shifts], refine=False)
+    k = int(np.nanargmin(e))
+    assert k < len(shifts) and abs(shifts[k] - 0.25) < 0.03, (k, shifts[k % len(shifts)])
 
 
 def test_sign_convention_left_turn_moves_content_right():

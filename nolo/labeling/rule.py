@@ -49,6 +49,10 @@ FORWARD_ZOOMS = (1.0, 1.3, 1.7)
 STATIC_MAD = 0.25
 # Mean grey-level change between two frames below which no exposure correction is made.
 EXPOSURE_TOLERANCE = 1.0
+# A hypothesis's brightness gain stays within this factor of the whole pair's (below): under a
+# free gain, a turn in front of plain walls lines up a wall of one grey with a wall of another
+# at a large, wrong shift (measured: 34 of 56 calibration votes of a flickering house video).
+GAIN_BAND = 0.25
 # A video whose median relative change of mean brightness between moving frames exceeds this
 # has a varying exposure (auto exposure, flicker): its pairs are compared exposure-matched. In a
 # steady video brightness changes mostly with the view (a turn to a darker wall), which is
@@ -152,11 +156,14 @@ class DenseScorer:
         af = a.astype(np.float32)
         # Texture of the first frame: residuals are divided by it over the same pixels, so a
         # hypothesis gains nothing from keeping only a blank stretch of wall in view.
-        return a, b, af, _texture(af)
+        # The brightness ratio of the whole frames: an exposure change belongs to the pair.
+        mb = float(cv2.mean(b)[0])
+        gain = float(cv2.mean(a)[0]) / mb if mb >= 1.0 else 1.0
+        return a, b, af, _texture(af), gain
 
     def errors(self, state, hyps: list[tuple[str, float]], refine: bool = True) -> np.ndarray:
         """Residual of each hypothesis; `refine=False` skips the flow (a cheap coarse search)."""
-        a, b, af, tex = state
+        a, b, af, tex, gain = state
         h, w = a.shape
         gx, gy = self.grid(h, w)
         c0, c1 = int(round(w * 0.375)), int(round(w * 0.625))
@@ -169,7 +176,7 @@ class DenseScorer:
             # Replicated borders keep the flow from locking onto an artificial black edge.
             bw = cv2.remap(b, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
             if self.exposure:
-                bw = match_exposure(a, bw, valid8)
+                bw = match_exposure(a, bw, valid8, around=gain)
             if not refine:  # the same quantities as below without the flow (masked means: fast)
                 res = cv2.mean(cv2.absdiff(bw, a), mask=valid8)[0]
                 out[i] = float(res / (cv2.mean(tex, mask=valid8)[0] + TEXTURE_FLOOR))
@@ -260,7 +267,7 @@ def _mad(a: np.ndarray, b: np.ndarray) -> float:
     return float(cv2.absdiff(a, b).mean())
 
 
-def match_exposure(a: np.ndarray, b: np.ndarray, mask: np.ndarray | None = None) -> np.ndarray:
+def match_exposure(a: np.ndarray, b: np.ndarray, mask: np.ndarray | None = None, around: float | None = None) -> np.ndarray:
     """``b`` scaled to the mean brightness of ``a`` over ``mask`` (one gain for the whole frame).
 
     The scorer calls it per hypothesis, on the part of the view both frames share under it: a
@@ -269,7 +276,9 @@ def match_exposure(a: np.ndarray, b: np.ndarray, mask: np.ndarray | None = None)
     A camera's auto exposure (or a flickering light) changes the brightness of the whole frame
     from one picture to the next; without this a brightness change outweighs the motion in
     every photometric residual. A change under EXPOSURE_TOLERANCE is left alone (a rendered
-    or steady video is compared exactly as before).
+    or steady video is compared exactly as before). ``around``: the whole pair's gain, which
+    the hypothesis's gain may differ from by at most GAIN_BAND (the exposure belongs to the
+    frames, not to a hypothesis).
     """
     ma, mb = cv2.mean(a, mask=mask)[0], cv2.mean(b, mask=mask)[0]
     if mb < 1.0 or abs(ma - mb) < EXPOSURE_TOLERANCE:
@@ -277,6 +286,8 @@ def match_exposure(a: np.ndarray, b: np.ndarray, mask: np.ndarray | None = None)
     # A gain only (what an exposure change is): matching the contrast as well would stretch the
     # noise of a blank wall into texture.
     g = min(max(ma / mb, 0.6), 1.6)
+    if around is not None:
+        g = min(max(g, around / (1 + GAIN_BAND)), around * (1 + GAIN_BAND))
     return cv2.convertScaleAbs(b, alpha=g)
 
 
@@ -745,7 +756,7 @@ def forward_share(scorer, state, turn_flow: tuple, zoom: float) -> float:
     fwd = scorer.last_flows[0]
     if fwd is None or turn_flow is None:
         return 0.0
-    a, b, _, tex = state
+    a, b, _, tex, _ = state
     # Pixels the second frame repeats exactly say nothing about the motion: a codec's skipped
     # blocks (at H.264 crf 42 a third of a turn's pixels), which would pass for a slide's far end.
     m = turn_flow[1] & fwd[1] & (tex > np.median(tex)) & (a != b)
