@@ -501,6 +501,40 @@ def _static_walk(block: int, extra: int):
     return (errors, static, *decide(errors, static))
 
 
+def test_the_calibrated_lens_tells_a_slide_from_a_turn():
+    # A sideways step in front of the synthetic room's walls and a 30 degree turn, both scored as
+    # the turn of the room's own lens: the lens rotated by its best angle fits the turn's image
+    # motion and cannot fit the slide's.
+    import cv2
+
+    from nolo.labeling.rule import displacement, lens_rotation_residual
+
+    def grey(frame):
+        return cv2.resize(cv2.cvtColor(frame, cv2.COLOR_RGB2GRAY), (48, 48), interpolation=cv2.INTER_AREA)
+
+    fr, pitch = 0.5 / math.tan(math.radians(42.5)), math.radians(-8.0)
+    t = math.radians(30)  # the image centre's shift for a 30 degree turn of this pitched lens
+    c = fr * math.cos(pitch) * math.sin(t) / (math.sin(pitch) ** 2 + math.cos(pitch) ** 2 * math.cos(t))
+    hyps = [("yaw", (c, fr, pitch)), ("yaw", (-c, fr, pitch))]
+    for seed in range(3):
+        cam = SyntheticCamera(96, 85.0, seed)
+        cam.pos, cam.heading = np.array([-2.0, 0.3 * seed - 0.5]), 0.5
+        a, side = grey(cam.frame()), 0.25 * np.array([math.sin(0.5), math.cos(0.5)])
+        cam.pos = cam.pos + side
+        slide = grey(cam.frame())
+        cam.pos, cam.heading = cam.pos - side, 0.5 - math.radians(30)
+        turn = grey(cam.frame())
+        fits = []
+        for b in (slide, turn):
+            scorer = DenseScorer(DISBackend())
+            state = scorer.prepare(a, b)
+            hyp = hyps[int(np.nanargmin(scorer.errors(state, hyps)))]
+            scorer.errors(state, [hyp])
+            flow, ok, _ = scorer.last_flows[0]
+            fits.append(lens_rotation_residual(displacement(*hyp, flow, 48, 48), ok, hyp, 48, 48))
+        assert fits[0] > 4 * fits[1], fits
+
+
 def test_no_motion_beyond_a_block_is_the_turn_that_follows_it():
     from nolo.labeling.rule import relabel_after_blocks
 

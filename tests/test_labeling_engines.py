@@ -216,12 +216,13 @@ def test_doom_slides_along_walls_are_labelled_forward(tmp_path):
     frames, z = _rendered(spec, tmp_path)
     acts = z["actions"]
     labels = _label(frames)
-    saved = rule.SLIDE_ROTATION, rule.SLIDE_SHARE
+    saved = rule.SLIDE_ROTATION, rule.SLIDE_SHARE, rule.SLIDE_LENS_RATIO
     try:
-        rule.SLIDE_ROTATION = rule.SLIDE_SHARE = float("inf")  # the same labeler without the slide tests
+        # the same labeler without the slide tests
+        rule.SLIDE_ROTATION = rule.SLIDE_SHARE = rule.SLIDE_LENS_RATIO = float("inf")
         plain = _label(frames)
     finally:
-        rule.SLIDE_ROTATION, rule.SLIDE_SHARE = saved
+        rule.SLIDE_ROTATION, rule.SLIDE_SHARE, rule.SLIDE_LENS_RATIO = saved
     cal = labels.info["calibration"]
     assert cal["slides_relabelled"] > 0 and plain.info["calibration"]["slides_relabelled"] == 0
     fwd = acts == FORWARD

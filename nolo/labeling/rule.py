@@ -88,6 +88,13 @@ SLIDE_FORWARD = 1.5
 # and a pure rotation explains the whole motion SLIDE_SHARE_ROTATION times worse than the median turn.
 SLIDE_SHARE = 0.35
 SLIDE_SHARE_ROTATION = 1.2
+# With the lens calibrated, also a slide: the video's lens rotated by the best angle explains the
+# motion SLIDE_LENS_RATIO times worse than a free rotation polynomial does (Doom's slides: median
+# 2x; turns of the houses and of MuJoCo, whose camera sits off the turning axis: mostly under
+# 1.7x), and SLIDE_LENS_ROTATION times worse than the video's median turn (or
+# SLIDE_SHARE_ROTATION times with the forward share above).
+SLIDE_LENS_RATIO = 1.7
+SLIDE_LENS_ROTATION = 2.5
 # A blocked forward move leaves the frame unchanged; trying forward again stays blocked, so the
 # moving pair after it is a turn. A video follows that pattern (a collector's walk, a robot that
 # turns when it bumps) when at least BLOCK_TURN_SHARE of the confident moving pairs right after
@@ -765,37 +772,92 @@ def forward_share(scorer, state, turn_flow: tuple, zoom: float) -> float:
 
 def relabel_slides(actions: np.ndarray, confidence: np.ndarray, errors: np.ndarray, tau: float, turn_flows: dict,
                    width: int, height: int, scorer, states: list, best_zoom: np.ndarray) -> dict[str, Any]:
-    """Relabel, in place, the turns that moved with parallax as MoveForward (see SLIDE_ROTATION).
+    """Relabel, in place, the turns that moved with parallax as MoveForward (see SLIDE_ROTATION
+    and SLIDE_LENS_RATIO).
 
     A turn's image motion is the same at every depth; a sideways slide along a wall moves the
     near wall more than the far end of the corridor, which the calibrated turn hypothesis plus
     a little flow can still line up photometrically. `parallax_fit` measures how far the whole
     motion is from a pure rotation; the video's own median over its turns says what a turn
     leaves (flow noise, lens), so the test needs no threshold in pixels. A milder misfit counts
-    where the forward move also explains much of the view better (`forward_share`). A relabelled
+    where the forward move also explains much of the view better (`forward_share`). Where the
+    calibration found the lens, `lens_rotation_residual` asks more: the motion of that lens
+    rotated, only the angle free (a wall slid past at a slant moves the view almost uniformly,
+    which a free rotation polynomial fits and a wide lens's rotation cannot). A relabelled
     pair's confidence is the forward hypothesis's softmax weight: it was a close call."""
     turned = [t for t in turn_flows if actions[t] != Action.MOVE_FORWARD]
-    rot = {}
+    rot, lens = {}, {}
+    lens_cache: dict = {}
     for t in turned:
         k = int(actions[t]) - 1
         hyps, flows = turn_flows[t]
         flow = flows[k]  # None where the hypothesis could not be scored
         if flow is not None:
-            rot[t] = parallax_fit(displacement(*hyps[k], flow[0], width, height), flow[1])["rot"] * 48.0 / width
+            d = displacement(*hyps[k], flow[0], width, height)
+            rot[t] = parallax_fit(d, flow[1])["rot"] * 48.0 / width
+            if hyps[k][0] == "yaw":
+                lens[t] = lens_rotation_residual(d, flow[1], hyps[k], width, height, lens_cache) * 48.0 / width
     if len(rot) < 8:  # too few turns to say what a turn leaves
         return {"slides_relabelled": 0}
     median = float(np.nanmedian(list(rot.values())))
+    lens_median = float(np.nanmedian(list(lens.values()))) if lens else float("nan")
+    shares: dict[int, float] = {}
+
+    def share(t: int) -> float:  # computed once, when a test needs it
+        if t not in shares:
+            shares[t] = forward_share(scorer, states[t], turn_flows[t][1][int(actions[t]) - 1], float(best_zoom[t]))
+        return shares[t]
+
     slid = []
     for t, r in rot.items():
         if errors[t, 0] >= SLIDE_FORWARD * errors[t, int(actions[t])]:
             continue  # forward motion is no close second
-        if r > SLIDE_ROTATION * median or (r > SLIDE_SHARE_ROTATION * median and forward_share(
-                scorer, states[t], turn_flows[t][1][int(actions[t]) - 1], float(best_zoom[t])) > SLIDE_SHARE):
+        if r > SLIDE_ROTATION * median or (r > SLIDE_SHARE_ROTATION * median and share(t) > SLIDE_SHARE):
+            slid.append(t)
+            continue
+        m = lens.get(t, float("nan"))
+        if m > SLIDE_LENS_RATIO * r and (m > SLIDE_LENS_ROTATION * lens_median or (
+                m > SLIDE_SHARE_ROTATION * lens_median and share(t) > SLIDE_SHARE)):
             slid.append(t)
     for t in slid:
         actions[t] = Action.MOVE_FORWARD
         confidence[t] = float(hypothesis_weights(errors[t], tau)[0])
-    return {"turn_rotation_residual": round(median, 4), "slides_relabelled": len(slid)}
+    out = {"turn_rotation_residual": round(median, 4), "slides_relabelled": len(slid)}
+    if lens:
+        out["turn_lens_residual"] = round(lens_median, 4)
+    return out
+
+
+def lens_rotation_residual(d: np.ndarray, ok: np.ndarray, hyp, width: int, height: int,
+                           cache: dict | None = None) -> float:
+    """Median distance (pixels) of a pair's image motion ``d`` from the video's own lens rotated
+    by the best angle: only the angle is free (a frontal wall slid past moves the view uniformly,
+    which the lens cannot do at wide angles). ``cache``: a dict kept across the pairs of a video
+    (their turn hypotheses repeat)."""
+    cache = {} if cache is None else cache
+    if "grid" not in cache:
+        cache["grid"] = np.meshgrid(np.arange(width, dtype=np.float32), np.arange(height, dtype=np.float32))
+    gx, gy = cache["grid"]
+    c0, fr, pitch = hyp[1]
+
+    def motion(c):
+        mx, my = hypothesis_map("yaw", (c, fr, pitch), gx, gy, width, height)
+        return np.dstack([mx - gx, my - gy])
+
+    if hyp not in cache:
+        d0 = motion(c0)
+        jac = (motion(c0 * 1.02) - d0) / (0.02 * c0)
+        cache[hyp] = d0, jac, np.isfinite(d0).all(axis=2) & np.isfinite(jac).all(axis=2)
+    d0, jac, finite = cache[hyp]
+    m = ok & np.isfinite(d).all(axis=2) & finite
+    if m.sum() < 12:
+        return float("nan")
+    # One Gauss-Newton step on the centre shift (the angle), about the hypothesis's own.
+    step = float((jac[m] * (d[m] - d0[m])).sum() / max(float((jac[m] ** 2).sum()), 1e-9))
+    fit = motion(c0 + step)
+    r = np.hypot(*(d - fit).transpose(2, 0, 1))[m]
+    r = r[np.isfinite(r)]
+    return _median(r) if len(r) else float("nan")
 
 
 def decide(errors: np.ndarray, static: np.ndarray) -> tuple[np.ndarray, np.ndarray, float]:
