@@ -49,7 +49,7 @@ FORWARD_ZOOMS = (1.0, 1.3, 1.7)
 STATIC_MAD = 0.25
 # Mean grey-level change between two frames below which no exposure correction is made.
 EXPOSURE_TOLERANCE = 1.0
-# A hypothesis's brightness gain stays within this factor of the whole pair's (below): under a
+# A hypothesis's brightness gain stays within this fraction of the whole pair's (below): under a
 # free gain, a turn in front of plain walls lines up a wall of one grey with a wall of another
 # at a large, wrong shift (measured: 34 of 56 calibration votes of a flickering house video).
 GAIN_BAND = 0.25
