@@ -95,6 +95,11 @@ SLIDE_SHARE_ROTATION = 1.2
 # SLIDE_SHARE_ROTATION times with the forward share above).
 SLIDE_LENS_RATIO = 1.7
 SLIDE_LENS_ROTATION = 2.5
+# Where the lens misfit is also SLIDE_LENS_STRONG times the median turn's, forward need only be
+# within SLIDE_FORWARD_STRONG times the turn's residual (Doom's glides: the slide carries on
+# into the next pair, and forward explains it less well).
+SLIDE_LENS_STRONG = 3.5
+SLIDE_FORWARD_STRONG = 2.5
 # A blocked forward move leaves the frame unchanged; trying forward again stays blocked, so the
 # moving pair after it is a turn. A video follows that pattern (a collector's walk, a robot that
 # turns when it bumps) when at least BLOCK_TURN_SHARE of the confident moving pairs right after
@@ -810,12 +815,14 @@ def relabel_slides(actions: np.ndarray, confidence: np.ndarray, errors: np.ndarr
 
     slid = []
     for t, r in rot.items():
-        if errors[t, 0] >= SLIDE_FORWARD * errors[t, int(actions[t])]:
+        m = lens.get(t, float("nan"))
+        # a motion far from any rotation of the lens may have forward a more distant second
+        strong = m > SLIDE_LENS_RATIO * r and m > SLIDE_LENS_STRONG * lens_median
+        if errors[t, 0] >= (SLIDE_FORWARD_STRONG if strong else SLIDE_FORWARD) * errors[t, int(actions[t])]:
             continue  # forward motion is no close second
         if r > SLIDE_ROTATION * median or (r > SLIDE_SHARE_ROTATION * median and share(t) > SLIDE_SHARE):
             slid.append(t)
             continue
-        m = lens.get(t, float("nan"))
         if m > SLIDE_LENS_RATIO * r and (m > SLIDE_LENS_ROTATION * lens_median or (
                 m > SLIDE_SHARE_ROTATION * lens_median and share(t) > SLIDE_SHARE)):
             slid.append(t)
