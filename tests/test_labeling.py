@@ -501,29 +501,33 @@ def _static_walk(block: int, extra: int):
     return (errors, static, *decide(errors, static))
 
 
+def _slide_and_turn(seed: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """48 px grey views of the synthetic room (85 degree lens): a view, the view after a quarter
+    step sideways, and the view after a 30 degree right turn from the same place."""
+    def grey(frame):
+        return cv2.resize(cv2.cvtColor(frame, cv2.COLOR_RGB2GRAY), (48, 48), interpolation=cv2.INTER_AREA)
+
+    cam = SyntheticCamera(96, 85.0, seed)
+    cam.pos, cam.heading = np.array([-2.0, 0.3 * seed - 0.5]), 0.5
+    a, side = grey(cam.frame()), 0.25 * np.array([math.sin(0.5), math.cos(0.5)])
+    cam.pos = cam.pos + side
+    slide = grey(cam.frame())
+    cam.pos, cam.heading = cam.pos - side, 0.5 - math.radians(30)
+    return a, slide, grey(cam.frame())
+
+
 def test_the_calibrated_lens_tells_a_slide_from_a_turn():
     # A sideways step in front of the synthetic room's walls and a 30 degree turn, both scored as
     # the turn of the room's own lens: the lens rotated by its best angle fits the turn's image
     # motion and cannot fit the slide's.
-    import cv2
-
     from nolo.labeling.rule import displacement, lens_rotation_residual
-
-    def grey(frame):
-        return cv2.resize(cv2.cvtColor(frame, cv2.COLOR_RGB2GRAY), (48, 48), interpolation=cv2.INTER_AREA)
 
     fr, pitch = 0.5 / math.tan(math.radians(42.5)), math.radians(-8.0)
     t = math.radians(30)  # the image centre's shift for a 30 degree turn of this pitched lens
     c = fr * math.cos(pitch) * math.sin(t) / (math.sin(pitch) ** 2 + math.cos(pitch) ** 2 * math.cos(t))
     hyps = [("yaw", (c, fr, pitch)), ("yaw", (-c, fr, pitch))]
     for seed in range(3):
-        cam = SyntheticCamera(96, 85.0, seed)
-        cam.pos, cam.heading = np.array([-2.0, 0.3 * seed - 0.5]), 0.5
-        a, side = grey(cam.frame()), 0.25 * np.array([math.sin(0.5), math.cos(0.5)])
-        cam.pos = cam.pos + side
-        slide = grey(cam.frame())
-        cam.pos, cam.heading = cam.pos - side, 0.5 - math.radians(30)
-        turn = grey(cam.frame())
+        a, slide, turn = _slide_and_turn(seed)
         fits = []
         for b in (slide, turn):
             scorer = DenseScorer(DISBackend())
@@ -553,22 +557,11 @@ def test_no_motion_beyond_a_block_is_the_turn_that_follows_it():
 def test_forward_share_tells_a_slide_along_a_wall_from_a_turn():
     # A sideways step leaves the far end of the room where it was, so the forward hypothesis
     # explains most of the view better than a turn; after a real turn it explains little.
-    import cv2
-
     from nolo.labeling.rule import forward_share
-
-    def grey(frame):
-        return cv2.resize(cv2.cvtColor(frame, cv2.COLOR_RGB2GRAY), (48, 48), interpolation=cv2.INTER_AREA)
 
     c = 0.5 / math.tan(math.radians(42.5)) * math.tan(math.radians(30))  # a 30 degree turn at 85 degrees
     for seed in range(3):
-        cam = SyntheticCamera(96, 85.0, seed)
-        cam.pos, cam.heading = np.array([-2.0, 0.3 * seed - 0.5]), 0.5
-        a, side = grey(cam.frame()), 0.25 * np.array([math.sin(0.5), math.cos(0.5)])
-        cam.pos = cam.pos + side
-        slide = grey(cam.frame())
-        cam.pos, cam.heading = cam.pos - side, 0.5 - math.radians(30)
-        turn = grey(cam.frame())
+        a, slide, turn = _slide_and_turn(seed)
         shares = []
         for b in (slide, turn):
             scorer = DenseScorer(DISBackend())
