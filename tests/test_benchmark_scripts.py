@@ -188,3 +188,25 @@ def test_camera_effects_refuses_a_negative_seed_offset_before_writing(tmp_path):
                          capture_output=True, text=True, timeout=300)
     assert_one_line_error(out, "--seed-offset must be >= 0")
     assert not (tmp_path / "out").exists()
+
+
+def test_goal_sightings_classes_a_failure_by_how_close_the_goal_was_seen():
+    import numpy as np
+
+    probe = load_probe("goal_sightings.py")
+    inf = np.inf
+    assert probe.classify(True, np.array([inf, inf]), 3.0) == "success"
+    assert probe.classify(False, np.array([inf, inf]), 3.0) == "never seen"
+    assert probe.classify(False, np.array([inf, 5.2, 4.1]), 3.0) == "seen only far"
+    assert probe.classify(False, np.array([6.0, 2.5, inf]), 3.0) == "seen near"
+
+
+@pytest.mark.parametrize("content, message", [(None, "results file not found"), ('{"episode_id": "x"}\n', "no episode with a recorded path"),
+                                              ('{"episode_id": "x", "scene_id": "nowhere", "path": [[0, 0, 0]]}\n', "not in")])
+def test_goal_sightings_refuses_bad_results_in_one_line(tiny, tmp_path, content, message):
+    root, _ = tiny
+    results = tmp_path / "results.jsonl"
+    if content is not None:
+        results.write_text(content)
+    out = run_script("goal_sightings.py", root, results)
+    assert_one_line_error(out, message)
