@@ -261,6 +261,8 @@ def eval_(
     run_dir, place_model or seed); a results folder that holds another spec under a name is refused."""
     _checked(_int("--max-steps", max_steps, 1, 100_000), _int("--max-episodes", max_episodes, 1),
              _int("--workers", workers, 0, MAX_WORKERS), _out_dir(out))
+    from concurrent.futures.process import BrokenProcessPool
+
     from nolo.data.dataset import DatasetError
     from nolo.evaluation import evaluate, parse_methods
 
@@ -279,6 +281,9 @@ def eval_(
         )
     except (ValueError, DatasetError) as exc:
         _fail(str(exc))
+    except BrokenProcessPool:
+        _fail(f"an evaluation worker process died (killed, out of memory or crashed); the finished episodes "
+              f"are kept in {out / 'results.jsonl'}: run the same command again to resume")
     typer.echo(f"{result['episodes']} episodes; report {result['index']}")
 
 

@@ -392,3 +392,17 @@ def test_help_and_messages_say_what_is_true(test_dataset):
     code, _, helptext = invoke(["label", "--help"])
     for name in backend_names():
         assert name in line and name in helptext, name
+
+
+def test_a_dead_evaluation_worker_is_one_line_that_says_how_to_resume(tmp_path, monkeypatch):
+    from concurrent.futures.process import BrokenProcessPool
+
+    import nolo.evaluation
+
+    def dies(*args, **kwargs):
+        raise BrokenProcessPool("A process in the process pool was terminated abruptly")
+
+    monkeypatch.setattr(nolo.evaluation, "evaluate", dies)
+    out = tmp_path / "results"
+    line = assert_one_line_error(["eval", tmp_path, "--out", out, "-m", "R=random"], match="worker process died")
+    assert "run the same command again to resume" in line and str(out / "results.jsonl") in line
