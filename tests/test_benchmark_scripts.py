@@ -210,3 +210,10 @@ def test_goal_sightings_refuses_bad_results_in_one_line(tiny, tmp_path, content,
         results.write_text(content)
     out = run_script("goal_sightings.py", root, results)
     assert_one_line_error(out, message)
+
+
+def test_goal_sightings_names_a_missing_dataset_in_one_line(tmp_path):
+    results = tmp_path / "results.jsonl"
+    results.write_text('{"episode_id": "x", "scene_id": "a", "path": [[0, 0, 0]]}\n')
+    out = run_script("goal_sightings.py", tmp_path / "nowhere", results)
+    assert_one_line_error(out, "dataset folder not found")

@@ -61,11 +61,14 @@ def main(argv: list[str] | None = None) -> int:
     if not rows:
         ap.error(f"{args.results} has no episode with a recorded path")
 
-    from nolo.data.dataset import Dataset
+    from nolo.data.dataset import Dataset, DatasetError
     from nolo.simulator.backends import get_backend, make_simulator
     from nolo.simulator.protocol import Pose
 
-    scenes = {s.scene_id: s for s in Dataset(args.dataset).scenes()}
+    try:
+        scenes = {s.scene_id: s for s in Dataset(args.dataset).scenes()}
+    except DatasetError as exc:
+        ap.error(str(exc))
     missing = sorted({r.get("scene_id") for r in rows} - set(scenes))
     if missing:
         ap.error(f"scenes of {args.results} not in {args.dataset}: {', '.join(map(str, missing[:5]))}")
