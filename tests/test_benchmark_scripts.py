@@ -217,3 +217,27 @@ def test_goal_sightings_names_a_missing_dataset_in_one_line(tmp_path):
     results.write_text('{"episode_id": "x", "scene_id": "a", "path": [[0, 0, 0]]}\n')
     out = run_script("goal_sightings.py", tmp_path / "nowhere", results)
     assert_one_line_error(out, "dataset folder not found")
+
+
+def test_oracle_localisation_carries_the_true_pose_into_the_map_frame():
+    import math
+
+    import numpy as np
+
+    probe = load_probe("oracle_localisation.py")
+    # one node, truly at (2, 3) facing +x (heading 0); in the map at (10, 0) facing +y
+    node_truth = np.array([[2.0, 3.0, 0.0]])
+    node_map = np.array([[10.0, 0.0, math.pi / 2]])
+    at_node = probe.map_pose((2.0, 3.0, 0.0), node_truth, node_map, 0.25, near_only=False)
+    assert np.allclose(at_node, (10.0, 0.0, math.pi / 2))
+    # 0.5 m ahead of the node (+x) is 2 steps along the node's map heading; 0.25 m to its left
+    # (world -z) one step to the map's left of it
+    ahead_left = probe.map_pose((2.5, 2.75, 0.3), node_truth, node_map, 0.25, near_only=False)
+    assert np.allclose(ahead_left, (10.0 - 1.0, 2.0, math.pi / 2 + 0.3))
+    assert probe.map_pose((4.0, 3.0, 0.0), node_truth, node_map, 0.25, near_only=True) is None  # 2 m away
+    assert probe.map_pose((2.0, 3.0, 1.0), node_truth, node_map, 0.25, near_only=True) is None  # 57 degrees off
+
+
+def test_oracle_localisation_refuses_a_missing_place_model_in_one_line(tmp_path):
+    out = run_script("oracle_localisation.py", tmp_path / "none.safetensors", tmp_path)
+    assert_one_line_error(out, "place model not found")

@@ -26,12 +26,14 @@ Each step (`act`):
   the robot's own moves carry the pose estimate, and it jumps back to the particles only when
   they confidently disagree for several steps, or when the robot keeps bumping into walls
   the map says are not there (relocalisation when lost);
-* plan: the nearest node's way to the goal, and a waypoint `lookahead` steps ahead on it;
-  turn to face the waypoint, walk; a blocked move is answered with a turn and a step;
+* plan: the way to the goal from the node nearby with the least distance plus way to go, and
+  a waypoint `lookahead` steps ahead on it; the robot steers for it around every place where
+  its own moves were refused (nolo.navigation.obstacles: off the walk the map knows no walls,
+  and the nearest node often stands behind one);
 * near the goal: when the place model says the goal view is within `approach_steps`, its
   action head steers to the goal image itself (the local controller);
 * at a goal node that does not show the goal, face the node's view, then give the node up and
-  plan to the next one;
+  plan to the next one; when every goal node is given up, the next best nodes become the goal;
 * STOP when P(the goal view is at most `stop_steps` away) exceeds `stop_threshold`, or a few
   steps straight on after the view came to look like the goal image (`stop_cosine`);
 * when its own moves have not taken it `stall_distance` steps in `stall_window` steps, it is
@@ -57,6 +59,7 @@ from nolo.actions import Action
 from nolo.fileio import content_digest
 from nolo.navigation.graph import ContextGraph, GraphConfig
 from nolo.navigation.localisation import LocaliserConfig, ParticleLocaliser
+from nolo.navigation.obstacles import ObstacleMemory
 from nolo.navigation.odometry import wrap
 
 CACHE_SIZE = 4
@@ -105,10 +108,17 @@ class NavigatorConfig:
     training videos."""
     blocked_relocalise: int = 3
     """Blocked moves while following the map before the pose estimate is dropped and found again."""
+    plan_around: bool = True
+    """Steer for the map's waypoints along a grid path around every place where the robot's own
+    moves were refused (nolo.navigation.obstacles), instead of straight at them and a random
+    turn at each bump: off the walk the nearest node often stands behind a wall."""
     relocalise_after: int = 3
     """Steps of confident particles far from the estimate before it jumps to them."""
     relocalise_distance: float = 3.0
     """'Far', steps."""
+    follow_radius: float = 3.0
+    """The way to the goal is followed from the node, within this many steps beyond the
+    nearest, with the least distance plus way to go (0: from the nearest node)."""
     lookahead: float = 2.0
     """Steps of path from the nearest node to the waypoint steered for."""
     face_degrees: float = 20.0
@@ -402,6 +412,8 @@ class HierarchicalNavigator:
         self.look_around = 0
         self.own_xy = (0.0, 0.0)  # the robot's own odometry, map-free: what the progress check reads
         self.own_heading = 0.0
+        self.obstacles = ObstacleMemory()
+        self.obstacles.visit(*self.own_xy)
         self.recent: deque[tuple[float, float]] = deque(maxlen=self.cfg.stall_window)
         self.escape = 0
         self.arriving = -1  # steps left before STOP once the goal view matched; -1: not arriving
@@ -413,6 +425,14 @@ class HierarchicalNavigator:
             self.active_goal_set = set()
             return
         goals = [int(g) for g in self.goal_nodes if int(g) not in self.given_up]
+        if not goals and self.given_up and len(self.goal_scores):
+            # every goal node was visited and did not show the goal: the next best nodes,
+            # ranked as before among those not given up, instead of exploring for the rest
+            order = [int(n) for n in np.argsort(-self.goal_scores) if int(n) not in self.given_up]
+            if order:
+                best = float(self.goal_scores[order[0]])
+                goals = [n for n in order if self.goal_scores[n] >= self.cfg.goal_relative * best][: self.cfg.max_goal_nodes]
+                self.goal_nodes = np.asarray(goals, dtype=np.int64)
         self.active_goals = np.asarray(goals, dtype=np.int64)
         self.active_goal_set = set(goals)
         if len(goals) == 0:
@@ -439,8 +459,11 @@ class HierarchicalNavigator:
     def _dead_reckon(self, action: int, blocked: bool) -> None:
         """Carry the robot's own map-free odometry (the progress check's) and the pose estimate
         by its own move (exact steps and turns)."""
-        if action == Action.MOVE_FORWARD and not blocked:
+        if action == Action.MOVE_FORWARD and blocked:
+            self.obstacles.refused(*self.own_xy, self.own_heading)
+        elif action == Action.MOVE_FORWARD:
             self.own_xy = (self.own_xy[0] + math.cos(self.own_heading), self.own_xy[1] + math.sin(self.own_heading))
+            self.obstacles.visit(*self.own_xy)
         elif action in (Action.TURN_LEFT, Action.TURN_RIGHT):
             self.own_heading += self.turn if action == Action.TURN_LEFT else -self.turn
         if self.pose is None:
@@ -471,6 +494,12 @@ class HierarchicalNavigator:
 
     def _steer(self, target_xy) -> int:
         x, y, h = self.pose
+        if self.cfg.plan_around:  # in the robot's own frame, where its bumps are kept
+            dh = self.own_heading - h
+            dx, dy = target_xy[0] - x, target_xy[1] - y
+            ox, oy = self.own_xy
+            target = (ox + dx * math.cos(dh) - dy * math.sin(dh), oy + dx * math.sin(dh) + dy * math.cos(dh))
+            return self.obstacles.steer(self.own_xy, self.own_heading, target, math.radians(self.cfg.face_degrees))
         bearing = float(wrap(math.atan2(target_xy[1] - y, target_xy[0] - x) - h))
         if abs(bearing) > math.radians(self.cfg.face_degrees):
             return int(Action.TURN_LEFT if bearing > 0 else Action.TURN_RIGHT)
@@ -577,22 +606,23 @@ class HierarchicalNavigator:
             self.detour -= 1
             return int(Action.MOVE_FORWARD), "unstick"
         if blocked:
-            if self.last_mode in ("navigate", "goal_node"):
+            on_map = self.last_mode in ("navigate", "goal_node")
+            if on_map:
                 # the map says the way is free: the estimate is wrong more often than the map
                 self.blocked_on_map += 1
                 if self.blocked_on_map >= cfg.blocked_relocalise:
                     self.pose, self.blocked_on_map = None, 0
                     self.look_around = 12  # relocalise while exploring, not by turning on the spot
-            self.detour = 1
-            return self._random_turn(), "unstick"
+            if not (on_map and cfg.plan_around and self.pose is not None):
+                self.detour = 1
+                return self._random_turn(), "unstick"
         if self.pose is None or not self.goal_in_video or self.cost is None:
             if self.pose is None and self.map["graph"] is not None and self.look_around < 12:  # turn on the spot first: views to localise from
                 self.look_around += 1
                 return int(Action.TURN_LEFT), "localise"
             return self._explore(blocked), "explore"
         g = self.map["graph"]
-        node, dist = g.nearest(self.pose[:2])
-        node = int(node)
+        node, dist = self._follow_node()
         step["map_node"] = node
         if not np.isfinite(self.cost[node]):
             return self._explore(blocked), "explore"
@@ -617,6 +647,22 @@ class HierarchicalNavigator:
         wp = g.waypoint(node, self.pred, cfg.lookahead)
         step["waypoint"] = int(wp)
         return self._steer(g.poses[wp, :2]), "navigate"
+
+    def _follow_node(self) -> tuple[int, float]:
+        """The node whose way to the goal the robot follows, and its distance: the nearest
+        (`follow_radius` 0), or the one within `follow_radius` steps beyond the nearest with the
+        least distance plus way to go. Near a crossing of the walk the nearest node flips
+        between passes whose ways differ, and the robot turns back and forth between them."""
+        g = self.map["graph"]
+        node, dist = g.nearest(self.pose[:2])
+        if self.cfg.follow_radius <= 0 or self.cost is None:
+            return int(node), float(dist)
+        near = np.asarray(g.tree.query_ball_point(self.pose[:2], float(dist) + self.cfg.follow_radius), dtype=np.int64)
+        if len(near) == 0:
+            return int(node), float(dist)
+        d = np.hypot(*(g.poses[near, :2] - np.asarray(self.pose[:2])).T)
+        k = int(np.argmin(d + self.cost[near]))
+        return int(near[k]), float(d[k])
 
     def _random_turn(self) -> int:
         return int(Action.TURN_LEFT if self.rng.random() < 0.5 else Action.TURN_RIGHT)

@@ -1,0 +1,167 @@
+"""What would NOLO-H reach if it always knew where it is on its map? Closed loop, the pose from the truth.
+
+    .venv/bin/python benchmarks/probes/oracle_localisation.py PLACE_MODEL DATASET
+        [--split unseen_room] [--protocol random] [--max-episodes 3] [--pose truth]
+        [--max-steps 500] [--seed 0] [--feature-cache DIR] [--set plan_around=false ...] [--json out.jsonl]
+
+Runs NOLO-H's episodes (the same as `nolo eval --split S --protocol P --max-episodes N`, the
+paper's success rule) with its pose estimate replaced, every step, by the simulator's pose
+carried into the map's frame through the context node whose frame was truly taken nearest
+(position, and heading at 0.3 m a radian): exact where the walk went, off by the map's local
+drift elsewhere. Everything else (the map, goal nodes, planning, the controller, STOP) is the
+navigator's own, so the gap to `--pose own` is what localisation costs, and what is left
+below 100 % is what the rest costs.
+
+    --pose truth       the truth on every step
+    --pose truth-near  the truth only where a context frame was taken within 1 m and 45 deg
+                       (a perfect place recogniser); elsewhere not placed (it explores)
+    --pose own         the navigator's own localisation (as `nolo eval`)
+
+Prints SR and the share of each navigator mode over the steps; `--json` keeps one record per
+episode.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+from pathlib import Path
+
+import numpy as np
+
+HEADING_METRES = 0.3
+"""Metres a radian of heading difference counts as when the nearest node is chosen."""
+
+
+def map_pose(truth, node_truth: np.ndarray, node_map: np.ndarray, step: float, near_only: bool):
+    """The true pose (x, z, heading) in the map's frame through the node truly nearest it, or
+    None when ``near_only`` and no node lies within 1 m and 45 degrees."""
+    x, z, h = truth
+    dist = np.hypot(node_truth[:, 0] - x, node_truth[:, 1] - z)
+    dang = np.abs(np.angle(np.exp(1j * (node_truth[:, 2] - h))))
+    k = int(np.argmin(dist + HEADING_METRES * dang))
+    if near_only and not (dist[k] <= 1.0 and dang[k] <= math.radians(45)):
+        return None
+    xk, zk, hk = node_truth[k]
+    dx, dy = x - xk, -(z - zk)  # world (x, z) with heading measured from +x toward -z
+    forward = (math.cos(hk) * dx + math.sin(hk) * dy) / step
+    left = (-math.sin(hk) * dx + math.cos(hk) * dy) / step
+    mx, my, mh = node_map[k]
+    return (mx + forward * math.cos(mh) - left * math.sin(mh), my + forward * math.sin(mh) + left * math.cos(mh),
+            mh + (h - hk))
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("place_model")
+    ap.add_argument("dataset")
+    ap.add_argument("--split", default="unseen_room")
+    ap.add_argument("--protocol", default="random", choices=("random", "trajectory"))
+    ap.add_argument("--max-episodes", type=int, default=3, help="per scene, spread as `nolo eval` spreads them")
+    ap.add_argument("--pose", default="truth", choices=("truth", "truth-near", "own"))
+    ap.add_argument("--max-steps", type=int, default=500)
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--labels", default="dis", help="label set of the context videos")
+    ap.add_argument("--feature-cache", default=None, help="the navigator's feature cache folder")
+    ap.add_argument("--set", nargs="*", default=[], metavar="KEY=VALUE", help="navigator options")
+    ap.add_argument("--json", default=None, metavar="FILE", help="one record per episode (JSON lines)")
+    args = ap.parse_args(argv)
+    if not Path(args.place_model).is_file():
+        ap.error(f"place model not found: {args.place_model}")
+    if args.max_episodes < 1 or args.max_steps < 1:
+        ap.error("--max-episodes and --max-steps must be >= 1")
+    if args.json is not None and (Path(args.json).exists() or not Path(args.json).resolve().parent.is_dir()):
+        ap.error(f"--json {args.json}: exists already, or its folder does not")
+    overrides = {}
+    for kv in args.set:
+        k, eq, v = kv.partition("=")
+        if not eq:
+            ap.error(f"--set takes KEY=VALUE, got {kv!r}")
+        overrides[k] = {"true": True, "false": False}.get(v.lower(), v)
+
+    import imageio.v3 as iio
+
+    from nolo.data.dataset import Dataset, DatasetError
+    from nolo.evaluation.api import select_scenes
+    from nolo.evaluation.episode import episode_seed
+    from nolo.evaluation.scheduling import spread_subset
+    from nolo.navigation import HierarchicalNavigator
+    from nolo.simulator.backends import get_backend, make_simulator
+    from nolo.simulator.protocol import Pose
+
+    try:
+        ds = Dataset(args.dataset)
+        scene_ids = select_scenes(args.dataset, [args.split])
+    except (DatasetError, ValueError) as exc:
+        ap.error(str(exc))
+
+    class TruthPlaced(HierarchicalNavigator):
+        """NOLO-H whose pose estimate is overwritten after its own localisation each step."""
+
+        truth = None  # (x, z, heading) of the simulator, set before every act()
+        node_truth = None
+
+        def _track(self, best, margin):
+            super()._track(best, margin)
+            if args.pose != "own":
+                step = self.sim_step
+                self.pose = map_pose(self.truth, self.node_truth, self.map["graph"].poses, step, args.pose == "truth-near")
+
+    try:
+        nav = TruthPlaced(args.place_model, seed=args.seed, stop_threshold=1.0, feature_cache=args.feature_cache, **overrides)
+    except (ValueError, TypeError) as exc:
+        ap.error(str(exc))
+    sim = None
+    records, modes_all = [], {}
+    out = None if args.json is None else open(args.json, "w")
+    for scene_id in scene_ids:
+        scene = ds.scene(scene_id)
+        if sim is None:
+            sim = make_simulator(scene.backend, scene.simulator_config)
+        sim.load_scene(get_backend(scene.backend).scene(scene_id))
+        nav.sim_step = float(scene.simulator_config.forward_step)
+        labels = scene.labels(args.labels)
+        frames = scene.frames()
+        for ep in spread_subset(scene.episodes(args.protocol), args.max_episodes):
+            goal = np.asarray(iio.imread(ep.goal_image))[..., :3]
+            nav.reset(frames, goal, labels.actions, seed=episode_seed(ep.episode_id, args.seed), context_static=labels.static)
+            nav.node_truth = np.asarray(scene.poses)[nav.map["graph"].frames]
+            obs = sim.reset(Pose(*ep.start))
+            success, modes, steps = False, {}, 0
+            while steps < args.max_steps:
+                steps += 1
+                nav.truth = tuple(obs.pose)
+                a = nav.act(obs.frame)
+                m = nav.trace[-1]["mode"]
+                modes[m] = modes.get(m, 0) + 1
+                if a == 3:
+                    break
+                obs = sim.step(a)
+                if sim.is_success(obs, ep.object_id):
+                    success = True
+                    break
+            rec = {"episode_id": ep.episode_id, "success": success, "steps": steps, "modes": modes}
+            records.append(rec)
+            for k, v in modes.items():
+                modes_all[k] = modes_all.get(k, 0) + v
+            if out is not None:
+                out.write(json.dumps(rec) + "\n")
+                out.flush()
+            print(f"{ep.episode_id}: {'success' if success else 'failure'} in {steps} steps", file=sys.stderr)
+    if sim is not None:
+        sim.close()
+    n = len(records)
+    sr = 100 * sum(r["success"] for r in records) / max(1, n)
+    total = sum(modes_all.values())
+    print(f"{n} episodes ({args.split}, {args.protocol}), pose: {args.pose}, options: {overrides or 'defaults'}")
+    print(f"SR {sr:.2f} %")
+    print("| mode | share of steps (%) |\n|---|---|")
+    for k, v in sorted(modes_all.items(), key=lambda kv: -kv[1]):
+        print(f"| {k} | {100 * v / total:.1f} |")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
