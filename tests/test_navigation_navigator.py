@@ -178,3 +178,13 @@ def test_closure_candidates_find_the_exhaustive_search_closures(place_model, two
     assert {tuple(c) for c in fast._visual_closures(emb)} == exhaustive
     with pytest.raises(ValueError, match="closure_candidates"):
         HierarchicalNavigator(place_model[0], closure_candidates=-1)
+
+
+def test_navigator_switches_given_as_text_read_false_as_false():
+    from nolo.navigation.navigator import _option_value
+
+    assert _option_value("plan_around", True, "false") is False
+    assert _option_value("plan_around", False, "True") is True
+    assert _option_value("lookahead", 2.0, "3") == 3.0
+    with pytest.raises(ValueError, match="plan_around"):
+        _option_value("plan_around", True, "maybe")

@@ -152,6 +152,16 @@ class NavigatorConfig:
     """... walks as the collector does for this many steps, approach off, before it plans again."""
 
 
+def _option_value(key: str, default, value):
+    """An option given as text (a probe's --set, a config file) in the type of its default:
+    "false" is False for a switch, not the truth of a non-empty string."""
+    if isinstance(default, bool) and isinstance(value, str):
+        if value.lower() not in ("true", "false", "1", "0"):
+            raise ValueError(f"navigator option {key!r} is true or false, got {value!r}")
+        return value.lower() in ("true", "1")
+    return type(default)(value)
+
+
 class HierarchicalNavigator:
     """NOLO-H; see the module docstring. ``reset`` / ``act`` as every nolo navigator."""
 
@@ -177,12 +187,12 @@ class HierarchicalNavigator:
         for k, v in overrides.items():  # flat keys from a method spec: stop_threshold=1.0, ...
             section, _, name = k.partition(".")
             if name and section in ("graph", "localiser") and hasattr(getattr(cfg, section), name):
-                sub = getattr(cfg, section)
-                setattr(sub, name, type(getattr(sub, name))(v))
+                target, field_name = getattr(cfg, section), name
             elif hasattr(cfg, k) and k not in ("graph", "localiser"):
-                setattr(cfg, k, type(getattr(cfg, k))(v))
+                target, field_name = cfg, k
             else:
                 raise ValueError(f"unknown navigator option {k!r}")
+            setattr(target, field_name, _option_value(k, getattr(target, field_name), v))
         for name in ("goal_match", "view_match"):
             if getattr(cfg, name) not in ("place", "features", "blend"):
                 raise ValueError(f"{name} must be place, features or blend, got {getattr(cfg, name)!r}")
