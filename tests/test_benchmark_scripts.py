@@ -241,3 +241,21 @@ def test_oracle_localisation_carries_the_true_pose_into_the_map_frame():
 def test_oracle_localisation_refuses_a_missing_place_model_in_one_line(tmp_path):
     out = run_script("oracle_localisation.py", tmp_path / "none.safetensors", tmp_path)
     assert_one_line_error(out, "place model not found")
+
+
+def test_heading_cues_score_the_heading_each_cue_ranks_first():
+    probe = load_probe("heading_cues.py")
+    cues = {c: 0.0 for c in probe.CUES}
+    rows = []
+    for start, to_walk, gains in (("near", 0.5, (0.0, 0.2)), ("far", 3.0, (2.0, 0.0))):
+        for k, g in enumerate(gains):  # every cue ranks heading 1 first
+            rows.append({"start": start, "heading": k, "to_walk": to_walk, "gain": g, **{c: float(k) for c in cues}})
+    res = probe.cue_gains(rows, off_walk=1.5)
+    assert res["all"]["starts"] == 2 and res["off_walk"]["starts"] == 1
+    assert res["all"]["best"] == 1.1 and res["all"]["random"] == 0.55 and res["all"]["top5"] == 0.1
+    assert res["off_walk"]["cos"] == 0.0 and res["off_walk"]["best"] == 2.0
+
+
+def test_heading_cues_refuse_a_missing_place_model_in_one_line(tmp_path):
+    out = run_script("heading_cues.py", tmp_path / "none.safetensors", tmp_path)
+    assert_one_line_error(out, "place model not found")

@@ -142,7 +142,10 @@ def main(argv: list[str] | None = None) -> int:
                 if sim.is_success(obs, ep.object_id):
                     success = True
                     break
-            rec = {"episode_id": ep.episode_id, "success": success, "steps": steps, "modes": modes}
+            walk = np.asarray(scene.poses)
+            rec = {"episode_id": ep.episode_id, "success": success, "steps": steps, "modes": modes,
+                   # how far the start was from the walk: the map knows nothing off it
+                   "start_to_walk_m": round(float(np.hypot(*(walk[:, :2] - np.asarray(ep.start[:2])).T).min()), 2)}
             records.append(rec)
             for k, v in modes.items():
                 modes_all[k] = modes_all.get(k, 0) + v
