@@ -189,31 +189,3 @@ def test_navigator_switches_given_as_text_read_false_as_false():
     with pytest.raises(ValueError, match="plan_around"):
         _option_value("plan_around", True, "maybe")
 
-
-def test_seek_familiar_faces_the_heading_that_looked_most_like_the_map(place_model, two_room_data):
-    import numpy as np
-
-    from nolo.actions import Action
-    from nolo.navigation import HierarchicalNavigator
-
-    scene = Dataset(two_room_data).scenes()[0]
-    frames, labels = scene.frames(), scene.labels("ground_truth")
-    goal = scene.goal_image(scene.goals[0])
-    # never placed (the particles never agree that much): only the look around and the seek act
-    nav = HierarchicalNavigator(place_model[0], stop_threshold=1.0, seek_familiar=True, **{"localiser.confident": 1e9})
-    nav.reset(frames, goal, labels.actions, context_static=labels.static)
-    blank = np.full_like(frames[0], 127)
-    views = [frames[200] if i == 4 else blank for i in range(12)]  # the walk's own view at 4 x 30 degrees
-    acts = [nav.act(v) for v in views]
-    assert acts == [Action.TURN_LEFT] * 12 and {t["mode"] for t in nav.trace} == {"localise"}
-    headings = [h for h, _ in nav.look_views]
-    assert max(range(12), key=lambda i: nav.look_views[i][1]) == 4 and headings[4] == pytest.approx(4 * nav.turn)
-    seek = [nav.act(blank) for _ in range(5)]
-    assert seek[:4] == [Action.TURN_LEFT] * 4 and [t["mode"] for t in nav.trace[12:16]] == ["seek"] * 4
-    assert nav.trace[16]["mode"] == "explore"
-    # off (the default): it explores straight after the look around
-    off = HierarchicalNavigator(place_model[0], stop_threshold=1.0, **{"localiser.confident": 1e9})
-    off.reset(frames, goal, labels.actions, context_static=labels.static)
-    for v in views + [blank]:
-        off.act(v)
-    assert off.trace[12]["mode"] == "explore"

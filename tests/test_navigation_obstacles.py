@@ -67,14 +67,3 @@ def test_refused_moves_mark_cells_ahead_and_a_visit_clears_them():
     assert m.path((0.2, 0.2), (-3.0, 0.2)) is not None  # marks in the window: a path is planned
     assert ObstacleMemory().path((0.0, 0.0), (5.0, 0.0)) is None  # nothing known in the way
     assert np.allclose(ObstacleMemory().waypoint((0.0, 0.0), (5.0, 0.0)), (5.0, 0.0))
-
-
-def test_novel_cells_count_new_ground_up_to_the_first_refused_cell():
-    m = ObstacleMemory()
-    for x in range(0, 5):  # walked from (0, 0) to (4, 0) along +x
-        m.visit(x + 0.1, 0.1)
-    back = m.novel_cells(4.1, 0.1, math.pi, reach=6)  # the way it came: only (-1, -2) are new
-    ahead = m.novel_cells(4.1, 0.1, 0.0, reach=6)
-    assert ahead == 6 and back == 2
-    m.refused(4.1, 0.1, math.pi / 2)  # a wall one step to its left
-    assert m.novel_cells(4.1, 0.1, math.pi / 2, reach=6) == 0

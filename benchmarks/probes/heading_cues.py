@@ -33,6 +33,11 @@ import numpy as np
 CUES = ("blend", "place", "peak", "cos", "top5", "cosgap")
 
 
+def to_walk(walk: np.ndarray, x: float, z: float) -> float:
+    """Metres from (x, z) to the nearest camera position of the walk."""
+    return float(np.hypot(walk[:, 0] - x, walk[:, 1] - z).min())
+
+
 def cue_gains(rows: list[dict], off_walk: float) -> dict[str, dict[str, float]]:
     """Per subset ("all", "off_walk"): the mean gain of the heading each cue ranks first, of a
     random heading and of the best one, over the starts (rows grouped by "start")."""
@@ -101,12 +106,9 @@ def main(argv: list[str] | None = None) -> int:
         nav.reset(scene.frames(), goal, labels.actions, context_static=labels.static)
         walk = np.asarray(scene.poses)[:, :2]
 
-        def to_walk(x: float, z: float) -> float:
-            return float(np.hypot(walk[:, 0] - x, walk[:, 1] - z).min())
-
         for ep in episodes:
             x, z, h0 = ep.start
-            d0 = to_walk(x, z)
+            d0 = to_walk(walk, x, z)
             for k in range(12):
                 obs = sim.reset(Pose(x, z, h0 + k * math.pi / 6))
                 with torch.no_grad():
@@ -118,7 +120,7 @@ def main(argv: list[str] | None = None) -> int:
                 nearest = d0
                 for _ in range(args.steps):
                     obs = sim.step(0)
-                    nearest = min(nearest, to_walk(obs.pose[0], obs.pose[1]))
+                    nearest = min(nearest, to_walk(walk, obs.pose[0], obs.pose[1]))
                 rows.append({"start": ep.episode_id, "heading": k, "to_walk": round(d0, 3), "gain": round(d0 - nearest, 3),
                              "blend": float(blend.max()), "place": float(place.max()),
                              "peak": float(place.max() / (place.mean() + 1e-6)), "cos": float(cos.max()),

@@ -150,17 +150,6 @@ class NavigatorConfig:
     approach to a look-alike, a waypoint behind a wall): it drops its pose estimate and ..."""
     escape_steps: int = 16
     """... walks as the collector does for this many steps, approach off, before it plans again."""
-    seek_familiar: bool = False
-    """When the first look around (12 turns on the spot) has not placed the robot, face the
-    heading whose view matched the map best before exploring: toward the places the walk saw,
-    where it can be placed."""
-    explore_novelty: bool = False
-    """Exploring, turn at a blocked move toward the heading whose next steps cross the most
-    cells the robot has not stood in (its own memory: nolo.navigation.obstacles) instead of
-    the collector's 1-3 turns one way: away from where it has been."""
-    seek_every: int = 0
-    """With `seek_familiar`: after this many steps of exploring without being placed, look
-    around and face the most familiar heading again (0: only at the start)."""
 
 
 def _option_value(key: str, default, value):
@@ -414,7 +403,6 @@ class HierarchicalNavigator:
         self.pose = None  # (x, y, heading) on the map, or None: not localised
         self.margin = 0.0
         self.match_max = 0.0  # the view's best match with any node this step (0 without a map)
-        self.familiar = 0.0  # mean cosine of the view to its 5 most similar nodes (seek_familiar)
         self.localiser = None
         if self.map["graph"] is not None:
             if "localiser" not in self.map:  # its look-up tables are built once per map
@@ -432,9 +420,6 @@ class HierarchicalNavigator:
         self.explore_turns = 0
         self.explore_dir = int(Action.TURN_LEFT)
         self.look_around = 0
-        self.look_views: list[tuple[float, float]] = []  # (own heading, best view match) while looking around
-        self.seek_heading = None  # own heading to face before exploring (seek_familiar), or None
-        self.lost_steps = 0  # steps explored without being placed since the last look around
         self.own_xy = (0.0, 0.0)  # the robot's own odometry, map-free: what the progress check reads
         self.own_heading = 0.0
         self.obstacles = ObstacleMemory()
@@ -538,29 +523,12 @@ class HierarchicalNavigator:
         if self.explore_turns > 0:
             self.explore_turns -= 1
             return self.explore_dir
-        if blocked and self.cfg.explore_novelty:
-            turns = self._novel_turns()
-            self.explore_dir = int(Action.TURN_LEFT if turns > 0 else Action.TURN_RIGHT)
-            self.explore_turns = abs(turns) - 1
-            return self.explore_dir
         if blocked:
             self.explore_turns = int(self.rng.choice([1, 2, 3], p=[0.5, 0.3, 0.2])) - 1
             if self.rng.random() < 0.3:
                 self.explore_dir = int(Action.TURN_RIGHT if self.explore_dir == Action.TURN_LEFT else Action.TURN_LEFT)
             return self.explore_dir
         return int(Action.MOVE_FORWARD)
-
-    def _novel_turns(self, reach: int = 8) -> int:
-        """Turns (+ left, - right) to the heading whose next ``reach`` steps cross the most cells
-        not yet stood in, up to the first refused one; ties at random, fewer turns first."""
-        best, best_score = 1, -math.inf
-        (x, y), h0 = self.own_xy, self.own_heading
-        for n in (1, 2, 3, 4, 5, 6, -1, -2, -3, -4, -5):
-            novel = self.obstacles.novel_cells(x, y, h0 + n * self.turn, reach)
-            score = novel - 0.05 * abs(n) + 0.5 * self.rng.random()
-            if score > best_score:
-                best, best_score = n, score
-        return best
 
     @torch.no_grad()
     def act(self, observation) -> int:
@@ -581,8 +549,6 @@ class HierarchicalNavigator:
             self.localiser.observe(match)
             self._track(*self.localiser.estimate())
             self.match_max = float(match.max())
-            cos = (self.map["unit"] @ unit).numpy()
-            self.familiar = float(np.sort(cos)[-5:].mean())  # how much the view looks like the walk (seek_familiar)
         to_goal = self.model.pair(e_obs, self.goal_embedding)
         self.local_action = None if self.local is None else int(self.local.act(frame))
         goal_cos = float(unit @ self.goal_unit)
@@ -663,19 +629,7 @@ class HierarchicalNavigator:
         if self.pose is None or not self.goal_in_video or self.cost is None:
             if self.pose is None and self.map["graph"] is not None and self.look_around < 12:  # turn on the spot first: views to localise from
                 self.look_around += 1
-                self.look_views.append((self.own_heading, self.familiar))
-                if self.look_around == 12 and cfg.seek_familiar:
-                    self.seek_heading = max(self.look_views, key=lambda v: v[1])[0]
                 return int(Action.TURN_LEFT), "localise"
-            if self.pose is None and self.seek_heading is not None:
-                dh = float(wrap(self.seek_heading - self.own_heading))
-                if abs(dh) > self.turn / 2:
-                    return int(Action.TURN_LEFT if dh > 0 else Action.TURN_RIGHT), "seek"
-                self.seek_heading = None
-            if self.pose is None and self.map["graph"] is not None and cfg.seek_familiar and cfg.seek_every > 0:
-                self.lost_steps += 1
-                if self.lost_steps >= cfg.seek_every:  # still not placed: look around again
-                    self.lost_steps, self.look_around, self.look_views = 0, 0, []
             return self._explore(blocked), "explore"
         g = self.map["graph"]
         node, dist = self._follow_node()

@@ -91,17 +91,6 @@ class ObstacleMemory:
         ij = np.asarray(cells, dtype=np.float64) + np.asarray(lo, dtype=np.float64)
         return (ij + 0.5) * CELL
 
-    def novel_cells(self, x: float, y: float, heading: float, reach: int = 8) -> int:
-        """Cells not yet stood in along the next ``reach`` steps from (x, y) on ``heading``, up
-        to the first one a refused move marked: how much new ground that way opens."""
-        novel = 0
-        for s in range(1, reach + 1):
-            c = self.cell(x + s * math.cos(heading), y + s * math.sin(heading))
-            if c in self.blocked:
-                break
-            novel += c not in self.visited
-        return novel
-
     def ahead_refused(self, x: float, y: float, heading: float) -> bool:
         """Would a MoveForward from here land in a cell a refused move marked?"""
         return self.cell(x + math.cos(heading), y + math.sin(heading)) in self.blocked
