@@ -188,4 +188,3 @@ def test_navigator_switches_given_as_text_read_false_as_false():
     assert _option_value("lookahead", 2.0, "3") == 3.0
     with pytest.raises(ValueError, match="plan_around"):
         _option_value("plan_around", True, "maybe")
-

@@ -89,9 +89,11 @@ def main(argv: list[str] | None = None) -> int:
     try:
         ds = Dataset(args.dataset)
         scene_ids = select_scenes(args.dataset, [args.split])
+        for scene_id in scene_ids:  # every scene's labels before any work
+            ds.scene(scene_id).labels(args.labels)
+        nav = HierarchicalNavigator(args.place_model, stop_threshold=1.0, feature_cache=args.feature_cache)
     except (DatasetError, ValueError) as exc:
         ap.error(str(exc))
-    nav = HierarchicalNavigator(args.place_model, stop_threshold=1.0, feature_cache=args.feature_cache)
     sim, rows = None, []
     for scene_id in scene_ids:
         scene = ds.scene(scene_id)
@@ -116,7 +118,7 @@ def main(argv: list[str] | None = None) -> int:
                     unit = nav._centred_unit(feats[0])
                     place = nav.model.pair(nav._embed(feats)[0], nav.map["emb"]).within(2).numpy()
                 cos = (nav.map["unit"] @ unit).numpy()
-                blend = place * np.exp((cos - cos.max()) / nav.cfg.goal_temperature)
+                blend = place * nav._feature_match(unit)  # the navigator's view_match=blend
                 nearest = d0
                 for _ in range(args.steps):
                     obs = sim.step(0)

@@ -94,6 +94,8 @@ def main(argv: list[str] | None = None) -> int:
     try:
         ds = Dataset(args.dataset)
         scene_ids = select_scenes(args.dataset, [args.split])
+        for scene_id in scene_ids:  # every scene's labels before any work or any file
+            ds.scene(scene_id).labels(args.labels)
     except (DatasetError, ValueError) as exc:
         ap.error(str(exc))
 
@@ -124,6 +126,7 @@ def main(argv: list[str] | None = None) -> int:
         nav.sim_step = float(scene.simulator_config.forward_step)
         labels = scene.labels(args.labels)
         frames = scene.frames()
+        walk = np.asarray(scene.poses)
         for ep in spread_subset(scene.episodes(args.protocol), args.max_episodes):
             goal = np.asarray(iio.imread(ep.goal_image))[..., :3]
             nav.reset(frames, goal, labels.actions, seed=episode_seed(ep.episode_id, args.seed), context_static=labels.static)
@@ -142,7 +145,6 @@ def main(argv: list[str] | None = None) -> int:
                 if sim.is_success(obs, ep.object_id):
                     success = True
                     break
-            walk = np.asarray(scene.poses)
             rec = {"episode_id": ep.episode_id, "success": success, "steps": steps, "modes": modes,
                    # how far the start was from the walk: the map knows nothing off it
                    "start_to_walk_m": round(float(np.hypot(*(walk[:, :2] - np.asarray(ep.start[:2])).T).min()), 2)}
