@@ -577,3 +577,41 @@ def test_forward_share_tells_a_slide_along_a_wall_from_a_turn():
     scorer.errors(state, [("shift", c)])
     assert scorer.last_flows[0] is not None
     assert forward_share(scorer, state, scorer.last_flows[0], 1.0) == 0.0
+
+
+def _turns_with_misfit(misfits: list[float], seed: int = 0):
+    """Inputs of `relabel_slides` for a video of turn-labelled pairs (left turns by a pure shift of
+    0.3 W at 48 px) whose flow left after the turn is noise of the given sizes (pixels): the
+    rotation misfit of each pair grows with it. Forward is a close second everywhere."""
+    rng = np.random.default_rng(seed)
+    n = len(misfits)
+    hyps = [("shift", 0.3), ("shift", -0.3)]
+    turn_flows = {}
+    for t, s in enumerate(misfits):
+        f = rng.normal(0.0, s, (48, 48, 2)).astype(np.float32)
+        turn_flows[t] = (hyps, [(f, np.ones((48, 48), bool), np.zeros((48, 48), np.float32)), None])
+    errors = np.tile([1.2, 1.0, 3.0], (n, 1))
+    actions = np.full(n, int(Action.TURN_LEFT), dtype=np.int64)
+    return actions, np.full(n, 0.6, np.float32), errors, turn_flows
+
+
+@pytest.mark.parametrize("mild", [2, 10])
+def test_milder_slide_tests_hold_only_in_a_video_that_slides(mild, monkeypatch):
+    # 40 turns: most leave 0.2 px of misfit, `mild` of them 1.5x as much (past the forward-share
+    # test's 1.2x, under the plain test's 2x) with a high forward share, two of them 4x (the
+    # plain test). In a video where few turns pass a test (2 + 2 of 40) the mild ones are turns
+    # the milder test gets wrong (a camera off the turning axis, a codec's blocks): only the plain
+    # test's two become forward. In a video that slides (2 + 10 of 40) the mild ones are slides too.
+    import nolo.labeling.rule as rule
+
+    misfits = [0.8] * 2 + [0.3] * mild + [0.2] * (38 - mild)
+    actions, confidence, errors, turn_flows = _turns_with_misfit(misfits)
+    monkeypatch.setattr(rule, "forward_share", lambda scorer, state, flow, zoom: 0.5)
+    info = rule.relabel_slides(actions, confidence, errors, 0.5, turn_flows, 48, 48, scorer=None,
+                               states=[None] * len(misfits), best_zoom=np.ones(len(misfits)))
+    assert info["slide_share"] == pytest.approx((2 + mild) / 40)
+    assert (actions[:2] == Action.MOVE_FORWARD).all() and (actions[2 + mild:] == Action.TURN_LEFT).all()
+    sliding = mild == 10
+    assert sliding == ((2 + mild) / 40 >= rule.SLIDE_VIDEO_SHARE)
+    assert (actions[2:2 + mild] == (Action.MOVE_FORWARD if sliding else Action.TURN_LEFT)).all()
+    assert info["slides_relabelled"] == 2 + (mild if sliding else 0)

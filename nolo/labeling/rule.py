@@ -100,6 +100,13 @@ SLIDE_LENS_ROTATION = 2.5
 # into the next pair, and forward explains it less well).
 SLIDE_LENS_STRONG = 3.5
 SLIDE_FORWARD_STRONG = 2.5
+# Only the first test (SLIDE_ROTATION, forward within SLIDE_FORWARD) holds in every video; the
+# milder ones (forward share, lens misfit, forward a more distant second) only in a video that
+# slides: where at least SLIDE_VIDEO_SHARE of its turn-labelled pairs pass one of the tests
+# (Doom: 0.17-0.34). In a video that does not slide, what passes them is mostly true turns (a
+# camera off the turning axis, a codec's blocks, blur, noise; MuJoCo 0.05-0.16, H.264 crf 42
+# 0.02-0.13, the houses at most 0.02).
+SLIDE_VIDEO_SHARE = 0.15
 # A blocked forward move leaves the frame unchanged; trying forward again stays blocked, so the
 # moving pair after it is a turn. A video follows that pattern (a collector's walk, a robot that
 # turns when it bumps) when at least BLOCK_TURN_SHARE of the confident moving pairs right after
@@ -788,8 +795,10 @@ def relabel_slides(actions: np.ndarray, confidence: np.ndarray, errors: np.ndarr
     where the forward move also explains much of the view better (`forward_share`). Where the
     calibration found the lens, `lens_rotation_residual` asks more: the motion of that lens
     rotated, only the angle free (a wall slid past at a slant moves the view almost uniformly,
-    which a free rotation polynomial fits and a wide lens's rotation cannot). A relabelled
-    pair's confidence is the forward hypothesis's softmax weight: it was a close call."""
+    which a free rotation polynomial fits and a wide lens's rotation cannot). These milder tests
+    hold only in a video that slides (SLIDE_VIDEO_SHARE of its turns pass a test; recorded as
+    ``slide_share``). A relabelled pair's confidence is the forward hypothesis's softmax weight:
+    it was a close call."""
     turned = [t for t in turn_flows if actions[t] != Action.MOVE_FORWARD]
     rot, lens = {}, {}
     lens_cache: dict = {}
@@ -813,23 +822,29 @@ def relabel_slides(actions: np.ndarray, confidence: np.ndarray, errors: np.ndarr
             shares[t] = forward_share(scorer, states[t], turn_flows[t][1][int(actions[t]) - 1], float(best_zoom[t]))
         return shares[t]
 
-    slid = []
+    strict, mild = [], []  # the plain rotation misfit with forward a close second; the milder tests
     for t, r in rot.items():
         m = lens.get(t, float("nan"))
         # a motion far from any rotation of the lens may have forward a more distant second
         strong = m > SLIDE_LENS_RATIO * r and m > SLIDE_LENS_STRONG * lens_median
-        if errors[t, 0] >= (SLIDE_FORWARD_STRONG if strong else SLIDE_FORWARD) * errors[t, int(actions[t])]:
+        close = errors[t, 0] < SLIDE_FORWARD * errors[t, int(actions[t])]
+        if not close and not (strong and errors[t, 0] < SLIDE_FORWARD_STRONG * errors[t, int(actions[t])]):
             continue  # forward motion is no close second
-        if r > SLIDE_ROTATION * median or (r > SLIDE_SHARE_ROTATION * median and share(t) > SLIDE_SHARE):
-            slid.append(t)
-            continue
-        if m > SLIDE_LENS_RATIO * r and (m > SLIDE_LENS_ROTATION * lens_median or (
+        if close and r > SLIDE_ROTATION * median:
+            strict.append(t)
+        elif r > SLIDE_ROTATION * median or (r > SLIDE_SHARE_ROTATION * median and share(t) > SLIDE_SHARE):
+            mild.append(t)
+        elif m > SLIDE_LENS_RATIO * r and (m > SLIDE_LENS_ROTATION * lens_median or (
                 m > SLIDE_SHARE_ROTATION * lens_median and share(t) > SLIDE_SHARE)):
-            slid.append(t)
+            mild.append(t)
+    # The milder tests only where the video slides (see SLIDE_VIDEO_SHARE).
+    video_share = (len(strict) + len(mild)) / len(rot)
+    slid = strict + mild if video_share >= SLIDE_VIDEO_SHARE else strict
     for t in slid:
         actions[t] = Action.MOVE_FORWARD
         confidence[t] = float(hypothesis_weights(errors[t], tau)[0])
-    out = {"turn_rotation_residual": round(median, 4), "slides_relabelled": len(slid)}
+    out = {"turn_rotation_residual": round(median, 4), "slide_share": round(video_share, 4),
+           "slides_relabelled": len(slid)}
     if lens:
         out["turn_lens_residual"] = round(lens_median, 4)
     return out
