@@ -437,7 +437,7 @@ def test_after_a_block_an_unsure_forward_is_a_turn_where_the_video_turns_after_b
     errors, static, actions, confidence, tau = _block_walk("turn")
     assert actions[-1] == Action.MOVE_FORWARD and confidence[-1] < 0.8  # the close call, before
     info = relabel_after_blocks(actions, confidence, errors, static, tau)
-    assert info == {"turns_after_blocks": 1.0, "block_turns_relabelled": 1, "unseen_turns": 0}
+    assert info == {"turns_after_blocks": 1.0, "block_turns_relabelled": 1, "repeated_block_turns": 0, "unseen_turns": 0}
     assert actions[-1] == Action.TURN_LEFT and confidence[-1] < 0.8
     assert (actions[0::3] == Action.MOVE_FORWARD).all()  # the forward steps before each block are left alone
 
@@ -615,3 +615,30 @@ def test_milder_slide_tests_hold_only_in_a_video_that_slides(mild, monkeypatch):
     assert sliding == ((2 + mild) / 40 >= rule.SLIDE_VIDEO_SHARE)
     assert (actions[2:2 + mild] == (Action.MOVE_FORWARD if sliding else Action.TURN_LEFT)).all()
     assert info["slides_relabelled"] == 2 + (mild if sliding else 0)
+
+
+def test_after_a_block_a_pair_the_codec_repeated_is_a_turn_however_sure_its_forward_label():
+    # 6 blocks followed by a turn, 2 by a pair the codec left almost unchanged (a turn in front of a
+    # plain wall, 90 % of its pixels repeated), which forward explains best by far. Counted as
+    # evidence, those two hold the share of turns after blocks at 0.75, under BLOCK_TURN_SHARE,
+    # and nothing changes; left out, the video turns after blocks and they are its turns, unsure.
+    from nolo.labeling.rule import BLOCK_TURN_SHARE, decide, relabel_after_blocks
+
+    rows, static = [], []
+    for k in range(8):
+        rows += [[0.3, 2.0, 2.0], [np.nan, np.nan, np.nan], [2.0, 2.0, 0.3] if k < 6 else [0.3, 1.0, 1.2]]
+        static += [False, True, False]
+    errors, static = np.array(rows), np.array(static)
+    frozen = np.array([2 + 3 * k for k in (6, 7)])
+    repeated = np.full(len(static), 0.05)
+    repeated[frozen] = 0.9
+    actions, confidence, tau = decide(errors, static)
+    assert (actions[frozen] == Action.MOVE_FORWARD).all() and (confidence[frozen] > 0.8).all()
+    before = actions.copy(), confidence.copy()
+    info = relabel_after_blocks(actions, confidence, errors, static, tau)
+    assert info["turns_after_blocks"] == 0.75 < BLOCK_TURN_SHARE and info["block_turns_relabelled"] == 0
+    assert (actions == before[0]).all()
+    info = relabel_after_blocks(actions, confidence, errors, static, tau, repeated)
+    assert info["turns_after_blocks"] == 1.0 and info["repeated_block_turns"] == 2
+    assert (actions[frozen] == Action.TURN_LEFT).all() and (confidence[frozen] < 0.6).all()
+    assert (actions[0::3] == Action.MOVE_FORWARD).all()  # the forward steps before each block stay

@@ -115,6 +115,13 @@ SLIDE_VIDEO_SHARE = 0.15
 BLOCK_MIN = 5
 BLOCK_TURN_SHARE = 0.8
 BLOCK_SURE = 0.8
+# A moving pair whose second frame repeats at least this share of the first frame's pixels exactly
+# (48 px) shows little of its motion: a codec's skipped blocks (H.264 crf 42: a turn in front of a
+# plain wall, its motion delivered pairs later). Right after a block such a pair is no confident
+# evidence either way: it is left out of the share above, and a forward label there is unsure.
+# Rendered and lightly compressed videos: the houses' moving pairs 0.06 (median), 0.55 at the 99th
+# percentile, none right after a block labelled forward.
+REPEATED_SHARE = 0.5
 # A video's turns carry momentum when its top rotation mode is their residue (see RESIDUE_SHARE)
 # or when at least RESIDUE_RUN_SHARE of its runs of turns (at least RESIDUE_RUNS runs) end in a
 # rotation of the same sign under RESIDUE_RATIO of the run's turns (see momentum_from_runs; turn
@@ -702,7 +709,8 @@ def label_pairs(frames: list[np.ndarray], scorer, static_frames: list[np.ndarray
     if turns is not None:
         calib.update(relabel_slides(actions, confidence, errors, tau, turn_flows, width, frames[0].shape[0],
                                     scorer=scorer, states=states, best_zoom=best_zoom))
-        calib.update(relabel_after_blocks(actions, confidence, errors, static, tau))
+        repeated = np.array([float(np.count_nonzero(small[t] == small[t + 1])) / small[t].size for t in range(n)])
+        calib.update(relabel_after_blocks(actions, confidence, errors, static, tau, repeated))
     calib["temperature"] = round(tau, 4)
     calib["exposure_jitter"] = round(jitter, 4)
     calib["exposure_matched"] = bool(getattr(scorer, "exposure", False))
@@ -727,11 +735,13 @@ def static_runs(static: np.ndarray) -> list[tuple[int, int]]:
 
 
 def relabel_after_blocks(actions: np.ndarray, confidence: np.ndarray, errors: np.ndarray, static: np.ndarray,
-                         tau: float) -> dict[str, Any]:
+                         tau: float, repeated: np.ndarray | None = None) -> dict[str, Any]:
     """Where the video turns after it is blocked (see BLOCK_TURN_SHARE), relabel in place the
     unsure MoveForward labels of the first moving pair after each no-motion pair as the better
     turn. Facing the wall it bumped into, a turn slides a near, plain wall sideways, which a zoom
     plus a little flow explains about as well. Confidence: the turn's softmax weight.
+    ``repeated``: per pair, the share of pixels the second frame repeats exactly; a forward label
+    there counts as unsure, whatever its confidence (see REPEATED_SHARE).
 
     A blocked move spans as many no-motion pairs as the video has frames per step (the median
     length of its no-motion runs); the pairs of a longer run beyond those are turns the picture did
@@ -744,13 +754,16 @@ def relabel_after_blocks(actions: np.ndarray, confidence: np.ndarray, errors: np
     def scored(idx: np.ndarray) -> np.ndarray:  # the pairs whose turns could be scored
         return idx[np.isfinite(errors[idx, 1:]).any(axis=1)]
 
-    sure = scored(plain)[confidence[scored(plain)] >= BLOCK_SURE]
+    frozen = np.zeros(len(static), bool) if repeated is None else np.asarray(repeated) >= REPEATED_SHARE
+    sure = scored(plain)[(confidence[scored(plain)] >= BLOCK_SURE) & ~frozen[scored(plain)]]
     share = float((actions[sure] != Action.MOVE_FORWARD).mean()) if len(sure) else 0.0
-    info = {"turns_after_blocks": round(share, 4), "block_turns_relabelled": 0, "unseen_turns": 0}
+    info = {"turns_after_blocks": round(share, 4), "block_turns_relabelled": 0, "repeated_block_turns": 0,
+            "unseen_turns": 0}
     if len(sure) < BLOCK_MIN or share < BLOCK_TURN_SHARE:
         return info
     moved = scored(after)
-    unsure = moved[(actions[moved] == Action.MOVE_FORWARD) & (confidence[moved] < BLOCK_SURE)]
+    unsure = moved[(actions[moved] == Action.MOVE_FORWARD) & ((confidence[moved] < BLOCK_SURE) | frozen[moved])]
+    info["repeated_block_turns"] = int((confidence[unsure] >= BLOCK_SURE).sum())
     for t in unsure:
         p = hypothesis_weights(errors[t], tau)
         k = 1 + int(np.argmax(p[1:]))
