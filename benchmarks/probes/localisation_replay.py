@@ -17,6 +17,9 @@ localises the same views.
     particles    the best particle alone, placed or not: the same score (the filter without the
                  navigator's tracking)
     near         the best particle's node within 1 m of the robot, any heading
+    metric       share of steps whose pose estimate lies within 1 m and 45 deg of the true pose
+                 carried into the map's frame (as oracle_localisation.py does): right off the
+                 walk too, where `localised` cannot be
 """
 
 from __future__ import annotations
@@ -31,6 +34,9 @@ from pathlib import Path
 import numpy as np
 
 from nolo.navigation.odometry import wrap
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from oracle_localisation import map_pose  # noqa: E402 - a sibling probe
 
 
 def _actions(path: np.ndarray) -> list[int]:
@@ -51,6 +57,12 @@ def _score(graph, node_truth: np.ndarray, est, pose) -> tuple[bool, bool]:
     dh = abs(float(wrap(heading - pose.heading)))
     close = math.hypot(nx - pose.x, nz - pose.z) <= 1.0
     return close and dh <= math.radians(45), close
+
+
+def _metric(est, truth, step: float) -> bool:
+    """The estimate (map frame) within 1 m and 45 deg of the truth carried into the map's frame."""
+    close = math.hypot(est[0] - truth[0], est[1] - truth[1]) * step <= 1.0
+    return bool(close and abs(float(wrap(est[2] - truth[2]))) <= math.radians(45))
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -109,7 +121,7 @@ def main(argv: list[str] | None = None) -> int:
     except ValueError as exc:
         ap.error(str(exc))
     sims: dict = {}
-    totals = {k: 0 for k in ("steps", "placed", "localised", "reachable", "particles", "near")}
+    totals = {k: 0 for k in ("steps", "placed", "localised", "reachable", "particles", "near", "metric")}
     t0 = time.time()
     dump = open(args.dump, "w") if args.dump else None  # noqa: SIM115 - closed at the end
     for r in rows:
@@ -122,6 +134,7 @@ def main(argv: list[str] | None = None) -> int:
         g = nav.map["graph"]
         node_truth = np.asarray(scene.poses)[g.frames]  # (x, z, heading) where each node's frame was taken
         path = np.asarray(r["path"], float)[: args.max_steps + 1]
+        step = float(scene.simulator_config.forward_step)
         obs = sim.reset(Pose(*path[0]))
         counts = dict.fromkeys(totals, 0)
 
@@ -132,15 +145,18 @@ def main(argv: list[str] | None = None) -> int:
             dist = np.hypot(node_truth[:, 0] - p.x, node_truth[:, 1] - p.z)
             dhs = np.abs(wrap(node_truth[:, 2] - p.heading))
             counts["steps"] += 1
+            truth = map_pose(tuple(p), node_truth, g.poses, step, False)
             if nav.pose is not None:
                 counts["placed"] += 1
                 counts["localised"] += _score(g, node_truth, nav.pose, p)[0]
+                counts["metric"] += _metric(nav.pose, truth, step)
             right, near = _score(g, node_truth, nav.localiser.estimate()[0], p)
             reachable = bool(((dist <= 1.0) & (dhs <= math.radians(45))).any())
             if dump:
                 t = nav.trace[-1]
                 dump.write(json.dumps(dict(episode=r["episode_id"], reachable=reachable, right=bool(right), near=bool(near),
-                                           placed=nav.pose is not None, margin=t["margin"], view_match=t["view_match"],
+                                           placed=nav.pose is not None, metric=_metric(nav.localiser.estimate()[0], truth, step),
+                                           margin=t["margin"], view_match=t["view_match"],
                                            mode=t["mode"])) + "\n")
             counts["reachable"] += reachable
             counts["particles"] += right
@@ -150,15 +166,15 @@ def main(argv: list[str] | None = None) -> int:
             totals[k] += counts[k]
         n = max(counts["steps"], 1)
         print(f"{r['episode_id']}: {counts['steps']} steps, localised {counts['localised'] / n:.2f}, "
-              f"particles {counts['particles'] / n:.2f}, reachable {counts['reachable'] / n:.2f} "
+              f"particles {counts['particles'] / n:.2f}, metric {counts['metric'] / n:.2f}, reachable {counts['reachable'] / n:.2f} "
               f"({time.time() - t0:.0f} s)", file=sys.stderr)
     if dump:
         dump.close()
     n = max(totals["steps"], 1)
     print(f"{len(rows)} episodes of {args.results} replayed ({totals['steps']} steps), options {options or 'default'}\n")
-    print("| placed (%) | localised (%) | reachable (%) | best particle right (%) | best particle within 1 m (%) |")
-    print("|---|---|---|---|---|")
-    print(" | ".join(["", *(f"{100 * totals[k] / n:.1f}" for k in ("placed", "localised", "reachable", "particles", "near")), ""]).strip())
+    print("| placed (%) | localised (%) | reachable (%) | best particle right (%) | best particle within 1 m (%) | metric (%) |")
+    print("|---|---|---|---|---|---|")
+    print(" | ".join(["", *(f"{100 * totals[k] / n:.1f}" for k in ("placed", "localised", "reachable", "particles", "near", "metric")), ""]).strip())
     return 0
 
 
