@@ -58,7 +58,7 @@ import torch
 from nolo.actions import Action
 from nolo.fileio import content_digest
 from nolo.navigation.graph import ContextGraph, GraphConfig
-from nolo.navigation.localisation import LocaliserConfig, ParticleLocaliser, VoteLocaliser
+from nolo.navigation.localisation import LocaliserConfig, ParticleLocaliser
 from nolo.navigation.obstacles import ObstacleMemory
 from nolo.navigation.odometry import wrap
 
@@ -199,8 +199,6 @@ class HierarchicalNavigator:
         if cfg.stall_window < 2 or cfg.escape_steps < 0 or cfg.goal_temperature <= 0 or cfg.arrive_steps < 0:
             raise ValueError(f"need stall_window >= 2, escape_steps >= 0, goal_temperature > 0 and arrive_steps >= 0, "
                              f"got {cfg.stall_window}, {cfg.escape_steps}, {cfg.goal_temperature}, {cfg.arrive_steps}")
-        if cfg.localiser.kind not in ("particles", "votes"):
-            raise ValueError(f"localiser.kind must be particles or votes, got {cfg.localiser.kind!r}")
         if cfg.closure_candidates < 0:
             raise ValueError(f"closure_candidates must be >= 0 (0: every node), got {cfg.closure_candidates}")
         self.cfg = cfg
@@ -408,8 +406,7 @@ class HierarchicalNavigator:
         self.localiser = None
         if self.map["graph"] is not None:
             if "localiser" not in self.map:  # its look-up tables are built once per map
-                kinds = {"particles": ParticleLocaliser, "votes": VoteLocaliser}
-                self.map["localiser"] = kinds[self.cfg.localiser.kind](self.map["graph"].poses, self.turn, self.cfg.localiser)
+                self.map["localiser"] = ParticleLocaliser(self.map["graph"].poses, self.turn, self.cfg.localiser)
             self.localiser = self.map["localiser"]
             self.localiser.rng = self.rng
             self.localiser.reset()
@@ -495,10 +492,8 @@ class HierarchicalNavigator:
         estimate, and it jumps to the particles' pose only when they confidently disagree for
         `relocalise_after` steps in a row (relocalisation)."""
         self.margin = margin
-        votes = self.cfg.localiser.kind == "votes"
-        confident = self.cfg.localiser.vote_confident if votes else self.cfg.localiser.confident
-        if self.pose is None or (votes and self.cfg.localiser.vote_follow):
-            # votes add up over the whole episode: a confident estimate already holds its history
+        confident = self.cfg.localiser.confident
+        if self.pose is None:
             if margin >= confident:
                 self.pose = best
             return
