@@ -554,6 +554,44 @@ def test_no_motion_beyond_a_block_is_the_turn_that_follows_it():
     assert (actions[static] == Action.MOVE_FORWARD).all()
 
 
+def test_a_run_the_codec_froze_takes_the_direction_its_turns_of_every_size_agree_on():
+    # A run of no-motion pairs two longer than a block: two turns the codec froze, their motion
+    # partly delivered in the pair after the run. Its single turn fits left a little better (a
+    # plain wall), but two and three turns fit right much better: the run and the pair after it
+    # are right turns, unsure. A video whose runs are all one block long is never touched.
+    from nolo.labeling.rule import relabel_after_blocks, run_turn_directions
+
+    class Scorer:  # residuals of the pair after the run by turn size (the calibrated 0.25 x m)
+        fits = {0.5: 4.3, -0.5: 1.4, 0.75: 4.0, -0.75: 1.5}
+        asked: list = []
+
+        def errors(self, state, hyps):
+            self.asked += [p for _, p in hyps]
+            return np.array([self.fits[round(p, 4)] for _, p in hyps])
+
+    errors, static, actions, confidence, tau = _static_walk(block=1, extra=0)
+    info = relabel_after_blocks(actions, confidence, errors, static, tau)
+    states = [None if s else object() for s in static]
+    before = actions.copy()
+    calib = {"turn_shift": 0.25, "unseen_turns": info["unseen_turns"]}
+    assert run_turn_directions(Scorer(), states, actions, confidence, errors, static, calib) == 0
+    assert (actions == before).all() and Scorer.asked == []
+
+    errors, static, actions, confidence, tau = _static_walk(block=1, extra=2)
+    q = len(static) - 2
+    errors[q] = [2.0, 1.6, 3.1]
+    actions[q], confidence[q] = Action.TURN_LEFT, 0.8
+    info = relabel_after_blocks(actions, confidence, errors, static, tau)
+    assert info["unseen_turns"] == 2 and (actions[q - 2:q + 1] == Action.TURN_LEFT).all()
+    states = [None if s else object() for s in static]
+    before = actions.copy()
+    calib = {"turn_shift": 0.25, "unseen_turns": info["unseen_turns"]}
+    assert run_turn_directions(Scorer(), states, actions, confidence, errors, static, calib) == 1
+    assert (actions[q - 2:q + 1] == Action.TURN_RIGHT).all() and (confidence[q - 2:q + 1] == 0.5).all()
+    assert actions[q - 3] == Action.MOVE_FORWARD  # the block itself stays a blocked forward move
+    assert (actions[:q - 3] == before[:q - 3]).all() and sorted(Scorer.asked) == [-0.75, -0.5, 0.5, 0.75]
+
+
 def test_forward_share_tells_a_slide_along_a_wall_from_a_turn():
     # A sideways step leaves the far end of the room where it was, so the forward hypothesis
     # explains most of the view better than a turn; after a real turn it explains little.

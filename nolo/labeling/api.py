@@ -18,7 +18,7 @@ from nolo.labeling.flow import FlowBackend, available_backends, get_backend
 from nolo.labeling.matching import MATCHERS, MatchScorer
 from nolo.labeling.rule import DenseScorer, PairDetails, label_pairs, static_flags
 
-LABELER_VERSION = 8  # 2: label files carry the per-pair no-motion flags; 3: slides relabelled, momentum residues not taken for the turn, unsure forwards after a block turned; 4: turns sized per pair and residues relabelled where turns carry momentum, unseen turns in long no-motion runs, slides by the forward share; 5: a hypothesis's exposure gain held near the pair's; 6: slides also by the calibrated lens's rotation misfit; 7: forward a more distant second where that misfit is strong; 8: the milder slide tests only in a video that slides, a pair the codec repeated is unsure after a block
+LABELER_VERSION = 9  # 2: label files carry the per-pair no-motion flags; 3: slides relabelled, momentum residues not taken for the turn, unsure forwards after a block turned; 4: turns sized per pair and residues relabelled where turns carry momentum, unseen turns in long no-motion runs, slides by the forward share; 5: a hypothesis's exposure gain held near the pair's; 6: slides also by the calibrated lens's rotation misfit; 7: forward a more distant second where that misfit is strong; 8: the milder slide tests only in a video that slides, a pair the codec repeated is unsure after a block; 9: a run the codec froze takes the direction its turns of every size agree on
 DEFAULT_BACKEND = "dis"
 DEFAULT_WIDTH = 48  # working width for dense flow: turns and steps stay clear, and it is fast
 MATCH_WIDTH = 160  # keypoint detectors need more pixels than dense flow

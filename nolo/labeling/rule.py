@@ -711,6 +711,8 @@ def label_pairs(frames: list[np.ndarray], scorer, static_frames: list[np.ndarray
                                     scorer=scorer, states=states, best_zoom=best_zoom))
         repeated = np.array([float(np.count_nonzero(small[t] == small[t + 1])) / small[t].size for t in range(n)])
         calib.update(relabel_after_blocks(actions, confidence, errors, static, tau, repeated))
+        calib["frozen_run_turns_flipped"] = run_turn_directions(scorer, states, actions, confidence, errors, static,
+                                                                calib)
     calib["temperature"] = round(tau, 4)
     calib["exposure_jitter"] = round(jitter, 4)
     calib["exposure_matched"] = bool(getattr(scorer, "exposure", False))
@@ -777,6 +779,59 @@ def relabel_after_blocks(actions: np.ndarray, confidence: np.ndarray, errors: np
             confidence[a + block:nxt] = 0.5
             info["unseen_turns"] += n - block
     return info
+
+
+def multi_turn_shift(calib: dict[str, Any], m: int) -> float | None:
+    """The centre shift (fraction of width) of m of the video's calibrated turns taken at once;
+    None where that leaves no shared view (an 80 degree yaw or more, a shift of a whole width)."""
+    c = calib["turn_shift"]
+    if calib.get("turn_model") != "yaw":
+        return m * c if m * c < 1.0 else None
+    fr, pitch = calib["focal"], math.radians(calib.get("pitch", 0.0))
+    th = m * abs(_yaw_angle(c, fr, pitch))
+    if th >= math.radians(80.0):
+        return None
+    cp, sp = math.cos(pitch), math.sin(pitch)
+    return fr * cp * math.sin(th) / (sp * sp + cp * cp * math.cos(th))
+
+
+def run_turn_directions(scorer, states: list, actions: np.ndarray, confidence: np.ndarray, errors: np.ndarray,
+                        static: np.ndarray, calib: dict[str, Any]) -> int:
+    """Give each run of no-motion pairs longer than a block that `relabel_after_blocks` filled
+    with the turn after it (its extra pairs: turns a codec froze, calib["unseen_turns"]) the turn
+    direction whose turns of every size from one to (the extra pairs + 1) fit the pair after the
+    run best together: the sum of their residuals, sizes that leave no shared view left out. The
+    frozen turns' motion lands in that pair, in part (the codec delivers some of it later still),
+    so its single turn alone is a weak witness of the direction (a plain wall, a few grey levels).
+    Relabels in place the turn after the run and the run's extra pairs where that direction
+    differs, with confidence 0.5 (the walk's pattern and a close call). A blocked move spans a
+    block, so a video whose runs are all one block long (our houses) is never touched. Returns
+    how many runs changed direction."""
+    if not calib.get("unseen_turns"):
+        return 0
+    runs = static_runs(static)
+    block = int(np.median([n for _, n in runs])) if runs else 1
+    flipped = 0
+    make = _turn_maker(calib)
+    for a, n in runs:
+        q = a + n
+        if n <= block or q >= len(static) or states[q] is None or actions[q] == Action.MOVE_FORWARD:
+            continue
+        total = np.array(errors[q, 1:], dtype=np.float64)
+        for m in range(2, n - block + 2):
+            s = multi_turn_shift(calib, m)
+            e = scorer.errors(states[q], [make(s), make(-s)]) if s is not None else np.full(2, np.nan)
+            if not np.isfinite(e).all():
+                break
+            total += e
+        if not np.isfinite(total).all():
+            continue
+        turn = HYPOTHESIS_ACTIONS[1 + int(np.argmin(total))]
+        if turn != actions[q]:
+            actions[a + block:q + 1] = turn
+            confidence[a + block:q + 1] = 0.5
+            flipped += 1
+    return flipped
 
 
 def forward_share(scorer, state, turn_flow: tuple, zoom: float) -> float:
