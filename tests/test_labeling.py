@@ -592,6 +592,36 @@ def test_a_run_the_codec_froze_takes_the_direction_its_turns_of_every_size_agree
     assert (actions[:q - 3] == before[:q - 3]).all() and sorted(Scorer.asked) == [-0.75, -0.5, 0.5, 0.75]
 
 
+def test_an_unsure_forward_label_whose_changed_pixels_follow_a_turn_is_that_turn(monkeypatch):
+    # Three forward labels: two unsure (a turn in front of a plain wall: the pixels that hardly
+    # changed favour forward), one sure. The turn explains most of the changed, textured pixels of
+    # the first, few of the second's. Only the first becomes its better turn, still unsure; in a
+    # video that slides (where a low share is a slide's mark) none does.
+    import nolo.labeling.rule as rule
+
+    shares = {0: 0.1, 1: 0.8, 2: 0.1}
+    monkeypatch.setattr(rule, "forward_share", lambda scorer, state, flow, zoom: shares[state])
+    errors = np.array([[1.0, 1.02, 1.1], [1.0, 1.1, 1.02], [0.2, 2.0, 2.0]])
+    tau = 0.2
+    states, flows = [0, 1, 2], {t: ([None, None], [None, None]) for t in range(3)}
+    zoom = np.ones(3)
+
+    def run(slide_share):
+        actions = np.full(3, int(Action.MOVE_FORWARD))
+        confidence = rule.hypothesis_weights(errors, tau).max(axis=1).astype(np.float32)
+        assert (confidence[:2] < rule.TURN_SHARE_SURE).all() and confidence[2] > 0.9
+        n = rule.turns_by_share(None, states, actions, confidence, errors, tau, flows, zoom,
+                                {"slide_share": slide_share})
+        return n, actions, confidence
+
+    n, actions, confidence = run(0.02)
+    assert n == 1 and actions[0] == Action.TURN_LEFT
+    assert confidence[0] == pytest.approx(rule.hypothesis_weights(errors[0], tau)[1]) and confidence[0] < 0.5
+    assert (actions[1:] == Action.MOVE_FORWARD).all()
+    n, actions, _ = run(rule.SLIDE_VIDEO_SHARE)
+    assert n == 0 and (actions == Action.MOVE_FORWARD).all()
+
+
 def test_forward_share_tells_a_slide_along_a_wall_from_a_turn():
     # A sideways step leaves the far end of the room where it was, so the forward hypothesis
     # explains most of the view better than a turn; after a real turn it explains little.

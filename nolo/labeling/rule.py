@@ -107,6 +107,12 @@ SLIDE_FORWARD_STRONG = 2.5
 # camera off the turning axis, a codec's blocks, blur, noise; MuJoCo 0.05-0.16, H.264 crf 42
 # 0.02-0.13, the houses at most 0.02).
 SLIDE_VIDEO_SHARE = 0.15
+# The other way round: an unsure forward label (under TURN_SHARE_SURE) whose changed, textured
+# pixels the better turn explains for all but FORWARD_SHARE_MAX of them is that turn (a turn in front of a
+# plain wall, where the pixels that did not change, or changed little, favour forward), in a video
+# that does not slide.
+TURN_SHARE_SURE = 0.5
+FORWARD_SHARE_MAX = 0.3
 # A blocked forward move leaves the frame unchanged; trying forward again stays blocked, so the
 # moving pair after it is a turn. A video follows that pattern (a collector's walk, a robot that
 # turns when it bumps) when at least BLOCK_TURN_SHARE of the confident moving pairs right after
@@ -713,6 +719,8 @@ def label_pairs(frames: list[np.ndarray], scorer, static_frames: list[np.ndarray
         calib.update(relabel_after_blocks(actions, confidence, errors, static, tau, repeated))
         calib["frozen_run_turns_flipped"] = run_turn_directions(scorer, states, actions, confidence, errors, static,
                                                                 calib)
+        calib["turned_by_share"] = turns_by_share(scorer, states, actions, confidence, errors, tau, turn_flows,
+                                                  best_zoom, calib)
     calib["temperature"] = round(tau, 4)
     calib["exposure_jitter"] = round(jitter, 4)
     calib["exposure_matched"] = bool(getattr(scorer, "exposure", False))
@@ -832,6 +840,26 @@ def run_turn_directions(scorer, states: list, actions: np.ndarray, confidence: n
             confidence[a + block:q + 1] = 0.5
             flipped += 1
     return flipped
+
+
+def turns_by_share(scorer, states: list, actions: np.ndarray, confidence: np.ndarray, errors: np.ndarray, tau: float,
+                   turn_flows: dict, best_zoom: np.ndarray, calib: dict[str, Any]) -> int:
+    """In a video that does not slide (calib["slide_share"] under SLIDE_VIDEO_SHARE), relabel in
+    place as the better turn the forward labels under TURN_SHARE_SURE whose changed, textured
+    pixels the turn explains better than forward for all but FORWARD_SHARE_MAX of them (see
+    `forward_share`). Confidence: the turn's softmax weight. Returns how many."""
+    if (calib.get("slide_share") or 0.0) >= SLIDE_VIDEO_SHARE:
+        return 0
+    done = 0
+    for t in np.flatnonzero((actions == Action.MOVE_FORWARD) & (confidence < TURN_SHARE_SURE)):
+        if t not in turn_flows or states[t] is None or not np.isfinite(errors[t, 1:]).any():
+            continue
+        k = int(np.nanargmin(np.where(np.isfinite(errors[t, 1:]), errors[t, 1:], np.inf)))
+        if forward_share(scorer, states[t], turn_flows[t][1][k], best_zoom[t]) < FORWARD_SHARE_MAX:
+            p = hypothesis_weights(errors[t], tau)
+            actions[t], confidence[t] = HYPOTHESIS_ACTIONS[1 + k], float(p[1 + k])
+            done += 1
+    return done
 
 
 def forward_share(scorer, state, turn_flow: tuple, zoom: float) -> float:
