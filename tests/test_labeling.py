@@ -616,7 +616,7 @@ def test_an_unsure_forward_label_whose_changed_pixels_follow_a_turn_is_that_turn
 
     n, actions, confidence = run(0.02)
     assert n == 1 and actions[0] == Action.TURN_LEFT
-    assert confidence[0] == pytest.approx(rule.hypothesis_weights(errors[0], tau)[1]) and confidence[0] < 0.5
+    assert confidence[0] == pytest.approx(min(rule.hypothesis_weights(errors[0], tau)[1], 0.5)) and confidence[0] <= 0.5
     assert (actions[1:] == Action.MOVE_FORWARD).all()
     n, actions, _ = run(rule.SLIDE_VIDEO_SHARE)
     assert n == 0 and (actions == Action.MOVE_FORWARD).all()

@@ -847,7 +847,9 @@ def turns_by_share(scorer, states: list, actions: np.ndarray, confidence: np.nda
     """In a video that does not slide (calib["slide_share"] under SLIDE_VIDEO_SHARE), relabel in
     place as the better turn the forward labels under TURN_SHARE_SURE whose changed, textured
     pixels the turn explains better than forward for all but FORWARD_SHARE_MAX of them (see
-    `forward_share`). Confidence: the turn's softmax weight. Returns how many."""
+    `forward_share`). Confidence: the turn's softmax weight, at most TURN_SHARE_SURE (a slide the
+    first slide test relabelled forward may have a turn of higher weight: still a close call).
+    Returns how many."""
     if (calib.get("slide_share") or 0.0) >= SLIDE_VIDEO_SHARE:
         return 0
     done = 0
@@ -857,7 +859,7 @@ def turns_by_share(scorer, states: list, actions: np.ndarray, confidence: np.nda
         k = int(np.nanargmin(np.where(np.isfinite(errors[t, 1:]), errors[t, 1:], np.inf)))
         if forward_share(scorer, states[t], turn_flows[t][1][k], best_zoom[t]) < FORWARD_SHARE_MAX:
             p = hypothesis_weights(errors[t], tau)
-            actions[t], confidence[t] = HYPOTHESIS_ACTIONS[1 + k], float(p[1 + k])
+            actions[t], confidence[t] = HYPOTHESIS_ACTIONS[1 + k], min(float(p[1 + k]), TURN_SHARE_SURE)
             done += 1
     return done
 
