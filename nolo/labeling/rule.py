@@ -107,6 +107,12 @@ SLIDE_FORWARD_STRONG = 2.5
 # camera off the turning axis, a codec's blocks, blur, noise; MuJoCo 0.05-0.16, H.264 crf 42
 # 0.02-0.13, the houses at most 0.02).
 SLIDE_VIDEO_SHARE = 0.15
+# The other way round: an unsure forward label (under TURN_SHARE_SURE) whose changed, textured
+# pixels the better turn explains for all but FORWARD_SHARE_MAX of them is that turn (a turn in front of a
+# plain wall, where the pixels that did not change, or changed little, favour forward), in a video
+# that does not slide.
+TURN_SHARE_SURE = 0.5
+FORWARD_SHARE_MAX = 0.3
 # A blocked forward move leaves the frame unchanged; trying forward again stays blocked, so the
 # moving pair after it is a turn. A video follows that pattern (a collector's walk, a robot that
 # turns when it bumps) when at least BLOCK_TURN_SHARE of the confident moving pairs right after
@@ -711,6 +717,10 @@ def label_pairs(frames: list[np.ndarray], scorer, static_frames: list[np.ndarray
                                     scorer=scorer, states=states, best_zoom=best_zoom))
         repeated = np.array([float(np.count_nonzero(small[t] == small[t + 1])) / small[t].size for t in range(n)])
         calib.update(relabel_after_blocks(actions, confidence, errors, static, tau, repeated))
+        calib["frozen_run_turns_flipped"] = run_turn_directions(scorer, states, actions, confidence, errors, static,
+                                                                calib)
+        calib["turned_by_share"] = turns_by_share(scorer, states, actions, confidence, errors, tau, turn_flows,
+                                                  best_zoom, calib)
     calib["temperature"] = round(tau, 4)
     calib["exposure_jitter"] = round(jitter, 4)
     calib["exposure_matched"] = bool(getattr(scorer, "exposure", False))
@@ -777,6 +787,81 @@ def relabel_after_blocks(actions: np.ndarray, confidence: np.ndarray, errors: np
             confidence[a + block:nxt] = 0.5
             info["unseen_turns"] += n - block
     return info
+
+
+def multi_turn_shift(calib: dict[str, Any], m: int) -> float | None:
+    """The centre shift (fraction of width) of m of the video's calibrated turns taken at once;
+    None where that leaves no shared view (an 80 degree yaw or more, a shift of a whole width)."""
+    c = calib["turn_shift"]
+    if calib.get("turn_model") != "yaw":
+        return m * c if m * c < 1.0 else None
+    fr, pitch = calib["focal"], math.radians(calib.get("pitch", 0.0))
+    th = m * abs(_yaw_angle(c, fr, pitch))
+    if th >= math.radians(80.0):
+        return None
+    cp, sp = math.cos(pitch), math.sin(pitch)
+    return fr * cp * math.sin(th) / (sp * sp + cp * cp * math.cos(th))
+
+
+def run_turn_directions(scorer, states: list, actions: np.ndarray, confidence: np.ndarray, errors: np.ndarray,
+                        static: np.ndarray, calib: dict[str, Any]) -> int:
+    """Give each run of no-motion pairs longer than a block that `relabel_after_blocks` filled
+    with the turn after it (its extra pairs: turns a codec froze, calib["unseen_turns"]) the turn
+    direction whose turns of every size from one to (the extra pairs + 1) fit the pair after the
+    run best together: the sum of their residuals, sizes that leave no shared view left out. The
+    frozen turns' motion lands in that pair, in part (the codec delivers some of it later still),
+    so its single turn alone is a weak witness of the direction (a plain wall, a few grey levels).
+    Relabels in place the turn after the run and the run's extra pairs where that direction
+    differs, with confidence 0.5 (the walk's pattern and a close call). A blocked move spans a
+    block, so a video whose runs are all one block long (our houses) is never touched. Returns
+    how many runs changed direction."""
+    if not calib.get("unseen_turns"):
+        return 0
+    runs = static_runs(static)
+    block = int(np.median([n for _, n in runs])) if runs else 1
+    flipped = 0
+    make = _turn_maker(calib)
+    for a, n in runs:
+        q = a + n
+        if n <= block or q >= len(static) or states[q] is None or actions[q] == Action.MOVE_FORWARD:
+            continue
+        total = np.array(errors[q, 1:], dtype=np.float64)
+        for m in range(2, n - block + 2):
+            s = multi_turn_shift(calib, m)
+            e = scorer.errors(states[q], [make(s), make(-s)]) if s is not None else np.full(2, np.nan)
+            if not np.isfinite(e).all():
+                break
+            total += e
+        if not np.isfinite(total).all():
+            continue
+        turn = HYPOTHESIS_ACTIONS[1 + int(np.argmin(total))]
+        if turn != actions[q]:
+            actions[a + block:q + 1] = turn
+            confidence[a + block:q + 1] = 0.5
+            flipped += 1
+    return flipped
+
+
+def turns_by_share(scorer, states: list, actions: np.ndarray, confidence: np.ndarray, errors: np.ndarray, tau: float,
+                   turn_flows: dict, best_zoom: np.ndarray, calib: dict[str, Any]) -> int:
+    """In a video that does not slide (calib["slide_share"] under SLIDE_VIDEO_SHARE), relabel in
+    place as the better turn the forward labels under TURN_SHARE_SURE whose changed, textured
+    pixels the turn explains better than forward for all but FORWARD_SHARE_MAX of them (see
+    `forward_share`). Confidence: the turn's softmax weight, at most TURN_SHARE_SURE (a slide the
+    first slide test relabelled forward may have a turn of higher weight: still a close call).
+    Returns how many."""
+    if (calib.get("slide_share") or 0.0) >= SLIDE_VIDEO_SHARE:
+        return 0
+    done = 0
+    for t in np.flatnonzero((actions == Action.MOVE_FORWARD) & (confidence < TURN_SHARE_SURE)):
+        if t not in turn_flows or states[t] is None or not np.isfinite(errors[t, 1:]).any():
+            continue
+        k = int(np.nanargmin(np.where(np.isfinite(errors[t, 1:]), errors[t, 1:], np.inf)))
+        if forward_share(scorer, states[t], turn_flows[t][1][k], best_zoom[t]) < FORWARD_SHARE_MAX:
+            p = hypothesis_weights(errors[t], tau)
+            actions[t], confidence[t] = HYPOTHESIS_ACTIONS[1 + k], min(float(p[1 + k]), TURN_SHARE_SURE)
+            done += 1
+    return done
 
 
 def forward_share(scorer, state, turn_flow: tuple, zoom: float) -> float:
