@@ -73,7 +73,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--episodes", type=int, default=15, help="episodes replayed (spread over the file)")
     ap.add_argument("--max-steps", type=int, default=300)
     ap.add_argument("--dump", default=None, metavar="FILE.jsonl",
-                    help="one line per step: reachable, the best particle right, the margin, the view's best node match")
+                    help="one line per step: reachable, the best particle right (by node, and metrically), the margin, "
+                         "the view's best node match")
     ap.add_argument("--set", nargs="*", default=[], metavar="KEY=VALUE", help="navigator options")
     args = ap.parse_args(argv)
     options = dict(kv.split("=", 1) for kv in args.set if "=" in kv)
@@ -150,12 +151,13 @@ def main(argv: list[str] | None = None) -> int:
                 counts["placed"] += 1
                 counts["localised"] += _score(g, node_truth, nav.pose, p)[0]
                 counts["metric"] += _metric(nav.pose, truth, step)
-            right, near = _score(g, node_truth, nav.localiser.estimate()[0], p)
+            best = nav.localiser.estimate()[0]
+            right, near = _score(g, node_truth, best, p)
             reachable = bool(((dist <= 1.0) & (dhs <= math.radians(45))).any())
             if dump:
                 t = nav.trace[-1]
                 dump.write(json.dumps(dict(episode=r["episode_id"], reachable=reachable, right=bool(right), near=bool(near),
-                                           placed=nav.pose is not None, metric=_metric(nav.localiser.estimate()[0], truth, step),
+                                           placed=nav.pose is not None, metric=_metric(best, truth, step),
                                            margin=t["margin"], view_match=t["view_match"],
                                            mode=t["mode"])) + "\n")
             counts["reachable"] += reachable

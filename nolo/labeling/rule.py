@@ -744,6 +744,12 @@ def static_runs(static: np.ndarray) -> list[tuple[int, int]]:
     return [(int(a), int(b - a)) for a, b in zip(edges[::2], edges[1::2], strict=True)]
 
 
+def block_length(runs: list[tuple[int, int]]) -> int:
+    """No-motion pairs one blocked move spans (the video's frames per step): the median length
+    of its `static_runs`."""
+    return int(np.median([n for _, n in runs])) if runs else 1
+
+
 def relabel_after_blocks(actions: np.ndarray, confidence: np.ndarray, errors: np.ndarray, static: np.ndarray,
                          tau: float, repeated: np.ndarray | None = None) -> dict[str, Any]:
     """Where the video turns after it is blocked (see BLOCK_TURN_SHARE), relabel in place the
@@ -758,7 +764,7 @@ def relabel_after_blocks(actions: np.ndarray, confidence: np.ndarray, errors: np
     not show (a codec repeating the frame of a turn in front of a plain wall), labelled as the turn
     that follows the run, with confidence 0.5: the walk's pattern, not the pixels, says so."""
     runs = static_runs(static)
-    block = int(np.median([n for _, n in runs])) if runs else 1
+    block = block_length(runs)
     after = np.array([a + n for a, n in runs if a + n < len(static)], dtype=np.int64)
     plain = np.array([a + n for a, n in runs if a + n < len(static) and n <= block], dtype=np.int64)
     def scored(idx: np.ndarray) -> np.ndarray:  # the pairs whose turns could be scored
@@ -818,7 +824,7 @@ def run_turn_directions(scorer, states: list, actions: np.ndarray, confidence: n
     if not calib.get("unseen_turns"):
         return 0
     runs = static_runs(static)
-    block = int(np.median([n for _, n in runs])) if runs else 1
+    block = block_length(runs)
     flipped = 0
     make = _turn_maker(calib)
     for a, n in runs:
