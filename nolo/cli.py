@@ -254,13 +254,14 @@ def eval_(
     max_steps: int = typer.Option(500, help="Step budget per episode, the same for every method."),
     max_episodes: int | None = typer.Option(None, help="Only the first N episodes per scene and protocol."),
     workers: int = typer.Option(0, help="Parallel worker processes (0: one per CPU core)."),
+    batch: int = typer.Option(8, help="Episodes of a scene each worker steps together, networks batched (NOLO-H; same results as 1)."),
 ) -> None:
     """Evaluate methods on a dataset's episodes: SR, SPL, TL, NE tables, charts, maps, index.html.
 
     A name given twice must name seeds of one method (the same kind and settings, another
     run_dir, place_model or seed); a results folder that holds another spec under a name is refused."""
     _checked(_int("--max-steps", max_steps, 1, 100_000), _int("--max-episodes", max_episodes, 1),
-             _int("--workers", workers, 0, MAX_WORKERS), _out_dir(out))
+             _int("--workers", workers, 0, MAX_WORKERS), _int("--batch", batch, 1, 64), _out_dir(out))
     from concurrent.futures.process import BrokenProcessPool
 
     from nolo.data.dataset import DatasetError
@@ -278,6 +279,7 @@ def eval_(
             max_steps=max_steps,
             max_episodes=max_episodes,
             workers=workers or _cpu_count(),
+            batch=batch,
         )
     except (ValueError, DatasetError) as exc:
         _fail(str(exc))

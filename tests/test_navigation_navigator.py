@@ -115,6 +115,40 @@ def test_navigator_reaches_a_goal_out_of_sight_of_the_start(sim, nav_rooms_spec,
     assert "navigate" in modes  # it followed the map, not only its eyes
 
 
+def test_episodes_stepped_together_equal_one_at_a_time(sim, nav_rooms_spec, place_model, two_room_data):
+    """Vectorised evaluation: four episodes in lock step, the encoder batched, a finished
+    episode's slot taking the next one, give every record and every step's decision of one at a time."""
+    from nolo.evaluation.episode import RunConfig, can_step_together, run_episode, run_episodes
+    from nolo.navigation import HierarchicalNavigator
+
+    scene = Dataset(two_room_data).scenes()[0]
+    sim.load_scene(nav_rooms_spec)
+    labels = scene.labels("ground_truth")
+    # the nearest goals first: those episodes end early and free their slots for the rest
+    episodes = sorted(scene.episodes("random") + scene.episodes("trajectory"), key=lambda e: e.geodesic_distance)[:6]
+    cfg = RunConfig(max_steps=80)
+    nav = HierarchicalNavigator(place_model[0], stop_threshold=0.7, view_candidates=16)
+    assert can_step_together(nav)
+    alone, traces = [], []
+    for ep in episodes:
+        alone.append(run_episode(sim, nav, scene, ep, scene.frames(), labels.actions, cfg, seed=3))
+        traces.append(nav.trace)
+    navs = [nav] + [nav.spawn() for _ in range(3)]
+    done = []
+    together = run_episodes(sim, navs, scene, episodes, scene.frames(), labels.actions, cfg, seed=3, on_done=done.append)
+    assert len(done) == len(episodes)
+    for a, b in zip(alone, together, strict=True):
+        a.pop("seconds"), b.pop("seconds")
+        assert a == b
+    assert any(r["tl"] < cfg.max_steps for r in alone), "some episode should end early and free its slot"
+    # the last four episodes ran on the four navigators: each one's trace is its episode's alone
+    assert sorted(len(n.trace) for n in navs) == sorted(len(t) for t in traces[-4:])
+    with pytest.raises(ValueError, match="one observation per navigator"):
+        HierarchicalNavigator.act_together(navs, [scene.frames()[0]])
+    with pytest.raises(ValueError, match="reset"):
+        nav.spawn().act(scene.frames()[0])
+
+
 def test_a_nolo_run_as_the_local_policy(sim, nav_rooms_spec, place_model, two_room_data, tmp_path):
     from nolo.evaluation.episode import RunConfig, run_episode
     from nolo.navigation import HierarchicalNavigator

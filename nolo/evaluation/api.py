@@ -74,6 +74,7 @@ def evaluate(
     workers: int = 1,
     max_episodes: int | None = None,
     chunk_size: int | None = None,
+    batch: int = 8,
     maps: int = 6,
     videos: int = 1,
     show_progress: bool = True,
@@ -89,6 +90,8 @@ def evaluate(
     Everything is checked before the results folder is made (nolo/validation.py): a name given
     twice names seeds of one method, and a results folder holding another method under one of
     these names is refused; the report shows only the (method, seed) pairs of this call.
+    batch: episodes of one scene each worker steps together, networks batched, for policies
+        that can (NOLO-H); the results are those of one at a time (1).
     maps, videos: sample episodes drawn on the floor plan, and shown as a video, per setting.
     Returns {"results": path, "index": path, "episodes": n, "scenes": [...]}.
     """
@@ -97,6 +100,7 @@ def evaluate(
     check_int("max_steps", max_steps, 1)
     check_int("max_episodes", max_episodes, 1)
     check_int("workers", workers, 1)
+    check_int("batch", batch, 1)
     check_int("maps", maps, 0)
     check_int("videos", videos, 0)
     check_output_dir(out_dir, "results folder")
@@ -113,7 +117,7 @@ def evaluate(
         _warn_policies_that_never_stop(methods)
     out_dir = Path(out_dir)
     results = out_dir / "results.jsonl"
-    cfg = RunConfig(max_steps=max_steps, success=success)
+    cfg = RunConfig(max_steps=max_steps, success=success, batch=batch)
     run_evaluation(dataset_root, methods, results, scenes, protocols, cfg, workers=workers, chunk_size=chunk_size,
                    max_episodes=max_episodes, show_progress=show_progress, sim=sim)
     # report only what this call asked for: the file may hold other methods / settings too

@@ -18,7 +18,7 @@ from typing import Any
 import numpy as np
 
 from nolo.data.dataset import PROTOCOLS, Dataset, SceneRecord
-from nolo.evaluation.episode import RunConfig, run_episode
+from nolo.evaluation.episode import RunConfig, can_step_together, run_episode, run_episodes
 from nolo.evaluation.methods import normalise_methods
 from nolo.evaluation.policies import labels_for, make_policy
 from nolo.evaluation.results import append_result, read_results, repair_results, result_key
@@ -94,20 +94,38 @@ def run_chunk(task: dict, sim=None, progress=None) -> list[dict]:
     policy = _get_policy(task["method"], spec)
     frames, actions = _context(scene, task["labels"])
     cfg = RunConfig(**task["run"])
-    out = []
+    seed = int(task["seed"])
+    episodes = []
     for protocol, ids in task["episodes"].items():
         wanted = set(ids)
-        for ep in scene.episodes(protocol):
-            if ep.episode_id not in wanted:
-                continue
-            rec = run_episode(sim, policy, scene, ep, frames, actions, cfg, seed=int(task["seed"]))
-            rec = {"method": task["method"], "seed": int(task["seed"]), "labels": task["labels"], "spec": spec, **rec}
-            if hasattr(policy, "stop_threshold"):  # the threshold in force, also where the spec left it to the run
-                rec["stop_threshold"] = float(policy.stop_threshold)
-            append_result(task["results"], rec)
-            out.append(rec)
-            (progress or report_progress)(1)
+        episodes += [ep for ep in scene.episodes(protocol) if ep.episode_id in wanted]
+    out = []
+
+    def finished(rec: dict) -> None:
+        rec = {"method": task["method"], "seed": seed, "labels": task["labels"], "spec": spec, **rec}
+        if hasattr(policy, "stop_threshold"):  # the threshold in force, also where the spec left it to the run
+            rec["stop_threshold"] = float(policy.stop_threshold)
+        append_result(task["results"], rec)
+        out.append(rec)
+        (progress or report_progress)(1)
+
+    if cfg.batch > 1 and len(episodes) > 1 and can_step_together(policy):
+        run_episodes(sim, _spawned(policy, min(cfg.batch, len(episodes))), scene, episodes, frames, actions, cfg,
+                     seed=seed, on_done=finished)
+    else:
+        for ep in episodes:
+            finished(run_episode(sim, policy, scene, ep, frames, actions, cfg, seed=seed))
     return out
+
+
+def _spawned(policy, n: int) -> list:
+    """The policy and n - 1 more made by its spawn() (kept for the worker's later tasks)."""
+    copies = _state.setdefault("spawned", {}).get(id(policy))
+    if not copies or copies[0] is not policy:
+        copies = _state["spawned"][id(policy)] = [policy]
+    while len(copies) < n:
+        copies.append(policy.spawn())
+    return copies[:n]
 
 
 def spread_subset(episodes: list, n: int | None) -> list:

@@ -81,8 +81,13 @@ class ParticleLocaliser:
             cover.append((cx * self.shape[1] + cy) * self.bins + hb)
             cover_node.append(node)
             cover_weight.append(w * near)
-        self.cover, self.cover_node = np.concatenate(cover), np.concatenate(cover_node)
-        self.cover_weight = np.concatenate(cover_weight)
+        cover, cover_node, cover_weight = np.concatenate(cover), np.concatenate(cover_node), np.concatenate(cover_weight)
+        # sorted by grid entry, so that each entry's best match is one reduceat (np.maximum.at is 5x slower)
+        order = np.argsort(cover, kind="stable")
+        self.cover_node, self.cover_weight = cover_node[order], cover_weight[order]
+        cover = cover[order]
+        first = np.flatnonzero(np.concatenate([[True], cover[1:] != cover[:-1]]))
+        self.cover_cells, self.cover_starts = cover[first], first
         self.reset()
 
     def reset(self) -> None:
@@ -109,7 +114,8 @@ class ParticleLocaliser:
         """Weigh every particle by the view's per-node match probabilities (N,)."""
         cfg = self.cfg
         grid = np.zeros(self.shape[0] * self.shape[1] * self.bins)
-        np.maximum.at(grid, self.cover, np.asarray(match, float)[self.cover_node] * self.cover_weight)
+        values = np.asarray(match, float)[self.cover_node] * self.cover_weight
+        grid[self.cover_cells] = np.maximum.reduceat(values, self.cover_starts)
         ix = np.floor((self.x - self.lo[0]) / cfg.cell).astype(np.int64)
         iy = np.floor((self.y - self.lo[1]) / cfg.cell).astype(np.int64)
         inside = (ix >= 0) & (ix < self.shape[0]) & (iy >= 0) & (iy < self.shape[1])

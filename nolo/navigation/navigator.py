@@ -46,6 +46,7 @@ Each step (`act`):
 
 from __future__ import annotations
 
+import copy
 import math
 import os
 from collections import OrderedDict, deque
@@ -63,6 +64,9 @@ from nolo.navigation.obstacles import ObstacleMemory
 from nolo.navigation.odometry import wrap
 
 CACHE_SIZE = 4
+ENCODER_BATCH = 8
+"""act_together encodes at most this many views at once: up to 8 the encoder's features are
+the same to the bit as one view at a time (measured, benchmarks/speed/bench_batching.py)."""
 
 
 @dataclass
@@ -92,6 +96,10 @@ class NavigatorConfig:
     `localiser.match_steps` steps apart)), "features" (exp of the centred-feature cosine gap
     to the best node over `goal_temperature`) or "blend" (their product; localised at the
     right node on 32.2 % of closed-loop steps against 21.3 % for "place")."""
+    view_candidates: int = 0
+    """The place model scores a view only against the K nodes most like it by centred-feature
+    cosine; the others match 0 ("place", "blend"; 0: every node). The view against every node
+    is most of a step's cost after the encoder."""
     localiser: LocaliserConfig = field(default_factory=LocaliserConfig)
     """How the robot is placed on the map (nolo.navigation.localisation)."""
     correct_drift: bool = True
@@ -199,6 +207,8 @@ class HierarchicalNavigator:
         if cfg.stall_window < 2 or cfg.escape_steps < 0 or cfg.goal_temperature <= 0 or cfg.arrive_steps < 0:
             raise ValueError(f"need stall_window >= 2, escape_steps >= 0, goal_temperature > 0 and arrive_steps >= 0, "
                              f"got {cfg.stall_window}, {cfg.escape_steps}, {cfg.goal_temperature}, {cfg.arrive_steps}")
+        if cfg.view_candidates < 0:
+            raise ValueError(f"view_candidates must be >= 0 (0: every node), got {cfg.view_candidates}")
         if cfg.closure_candidates < 0:
             raise ValueError(f"closure_candidates must be >= 0 (0: every node), got {cfg.closure_candidates}")
         self.cfg = cfg
@@ -407,11 +417,13 @@ class HierarchicalNavigator:
         if self.map["graph"] is not None:
             if "localiser" not in self.map:  # its look-up tables are built once per map
                 self.map["localiser"] = ParticleLocaliser(self.map["graph"].poses, self.turn, self.cfg.localiser)
-            self.localiser = self.map["localiser"]
+            # its own particles over the shared tables: navigators made by spawn() share the map
+            self.localiser = copy.copy(self.map["localiser"])
             self.localiser.rng = self.rng
             self.localiser.reset()
         self.last_action = None
         self.last_small = None
+        self.last_frame, self.last_features = None, None
         self.disagree = 0
         self.detour = 0
         self.blocked_on_map = 0
@@ -530,13 +542,53 @@ class HierarchicalNavigator:
             return self.explore_dir
         return int(Action.MOVE_FORWARD)
 
+    def spawn(self) -> HierarchicalNavigator:
+        """Another navigator for one more episode at a time (`act_together`): it shares this
+        one's place model, encoder and prepared maps, and keeps its own episode state."""
+        if self.local is not None:
+            raise ValueError("a navigator with a local_policy steps one episode at a time (no spawn)")
+        other = copy.copy(self)
+        other.map = None
+        other.__dict__.pop("goal_nodes", None)  # act() before reset() is an error in the copy too
+        return other
+
+    @classmethod
     @torch.no_grad()
+    def act_together(cls, navigators: list[HierarchicalNavigator], observations) -> list[int]:
+        """`act` for several navigators at once, one episode each (made by `spawn`): the frame
+        encoder runs once on all their views, in batches of at most `ENCODER_BATCH`, where its
+        features are the same to the bit as one view at a time, so every navigator acts as it
+        would alone. A view equal to the navigator's last (a blocked move) is not encoded again."""
+        frames = [np.asarray(o) for o in observations]
+        if len(frames) != len(navigators):
+            raise ValueError(f"act_together needs one observation per navigator, got {len(frames)} for {len(navigators)}")
+        for nav in navigators:
+            if nav.map is None or not hasattr(nav, "goal_nodes"):
+                raise ValueError("call reset(context_frames, goal_image) before act()")
+            if nav.encoder is not navigators[0].encoder:
+                raise ValueError("act_together needs navigators that share one encoder (made by spawn())")
+        feats: list[torch.Tensor | None] = [None] * len(frames)
+        todo = []
+        for i, (nav, frame) in enumerate(zip(navigators, frames, strict=True)):
+            if nav.last_frame is not None and np.array_equal(frame, nav.last_frame):
+                feats[i] = nav.last_features
+            else:
+                todo.append(i)
+        for chunk in range(0, len(todo), ENCODER_BATCH):
+            idx = todo[chunk: chunk + ENCODER_BATCH]
+            batch = navigators[0]._features(np.stack([frames[i] for i in idx]))
+            for row, i in enumerate(idx):
+                feats[i] = batch[row: row + 1]
+        return [nav._act_on(frame, f) for nav, frame, f in zip(navigators, frames, feats, strict=True)]
+
     def act(self, observation) -> int:
-        if self.map is None or not hasattr(self, "goal_nodes"):
-            raise ValueError("call reset(context_frames, goal_image) before act()")
-        frame = np.asarray(observation)
+        return self.act_together([self], [observation])[0]
+
+    @torch.no_grad()
+    def _act_on(self, frame: np.ndarray, feats: torch.Tensor) -> int:
+        """One step from the view and its encoder features (1, feature_dim)."""
         blocked = self._blocked(frame)
-        feats = self._features(frame)
+        self.last_frame, self.last_features = frame.copy(), feats
         e_obs = self._embed(feats)[0]
         if self.last_action is not None:
             if self.localiser is not None:
@@ -565,20 +617,29 @@ class HierarchicalNavigator:
         """A frozen feature centred on the video's mean, at unit length (what every cosine here compares)."""
         return torch.nn.functional.normalize(feats - self.map["mean"], dim=0)
 
-    def _feature_match(self, unit: torch.Tensor) -> np.ndarray:
+    def _feature_match(self, unit: torch.Tensor, cos: np.ndarray | None = None) -> np.ndarray:
         """Per node: exp(-(best cosine - its cosine) / goal_temperature) for a `_centred_unit`
-        feature; 1 at the most similar node."""
-        cos = (self.map["unit"] @ unit).numpy()
+        feature (or its cosines with the nodes, ``cos``); 1 at the most similar node."""
+        if cos is None:
+            cos = (self.map["unit"] @ unit).numpy()
         return np.exp((cos - cos.max()) / self.cfg.goal_temperature)
 
     def _view_match(self, unit: torch.Tensor, e_obs: torch.Tensor) -> np.ndarray:
         """Per node: how well the view (its `_centred_unit` feature and embedding) matches it
         (`view_match`), for the particles."""
         mode = self.cfg.view_match
+        cos = (self.map["unit"] @ unit).numpy()
         if mode == "features":
-            return self._feature_match(unit)
-        place = self.model.pair(e_obs, self.map["emb"]).within(self.cfg.localiser.match_steps).numpy()
-        return place if mode == "place" else place * self._feature_match(unit)
+            return self._feature_match(unit, cos)
+        k, emb = self.cfg.view_candidates, self.map["emb"]
+        within = self.cfg.localiser.match_steps
+        if 0 < k < len(cos):
+            cand = np.argpartition(-cos, k - 1)[:k]
+            place = np.zeros(len(cos), dtype=np.float32)
+            place[cand] = self.model.pair(e_obs, emb[torch.from_numpy(cand)]).within(within).numpy()
+        else:
+            place = self.model.pair(e_obs, emb).within(within).numpy()
+        return place if mode == "place" else place * self._feature_match(unit, cos)
 
     def executed(self, action: int) -> None:
         """Say which action was really executed after the last act() (a replay, or a robot that
