@@ -143,6 +143,8 @@ def test_episodes_stepped_together_equal_one_at_a_time(sim, nav_rooms_spec, plac
     assert any(r["tl"] < cfg.max_steps for r in alone), "some episode should end early and free its slot"
     # the last four episodes ran on the four navigators: each one's trace is its episode's alone
     assert sorted(len(n.trace) for n in navs) == sorted(len(t) for t in traces[-4:])
+    # the place model scored the view against its 16 most similar nodes only
+    assert 0 < (nav._view_match(nav._centred_unit(nav.last_features[0]), nav._embed(nav.last_features)[0]) > 0).sum() <= 16
     with pytest.raises(ValueError, match="one observation per navigator"):
         HierarchicalNavigator.act_together(navs, [scene.frames()[0]])
     with pytest.raises(ValueError, match="reset"):

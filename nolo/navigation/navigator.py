@@ -96,10 +96,12 @@ class NavigatorConfig:
     `localiser.match_steps` steps apart)), "features" (exp of the centred-feature cosine gap
     to the best node over `goal_temperature`) or "blend" (their product; localised at the
     right node on 32.2 % of closed-loop steps against 21.3 % for "place")."""
-    view_candidates: int = 0
+    view_candidates: int = 64
     """The place model scores a view only against the K nodes most like it by centred-feature
-    cosine; the others match 0 ("place", "blend"; 0: every node). The view against every node
-    is most of a step's cost after the encoder."""
+    cosine; the others match 0 ("place", "blend"; 0: every node). Against every node (671 in
+    a 900-frame video) it was 40 % of a step; at K = 64 the apartments' random starts reach
+    as many goals (21 / 25 / 19 of 45 against 19 / 26 / 20, 3 seeds) and the replayed views
+    are localised as well (22.2 against 21.9 % metrically right)."""
     localiser: LocaliserConfig = field(default_factory=LocaliserConfig)
     """How the robot is placed on the map (nolo.navigation.localisation)."""
     correct_drift: bool = True
