@@ -2,6 +2,7 @@
 
 import dataclasses
 
+import numpy as np
 import pytest
 
 from nolo.data.dataset import Dataset
@@ -86,6 +87,20 @@ def test_goal_not_in_video_for_a_goal_of_another_scene(place_model, two_room_dat
     by_features.reset(frames, own, labels.actions, context_static=labels.static)
     assert by_features.goal_in_video and 1 <= len(by_features.goal_nodes) <= by_features.cfg.max_goal_nodes
     assert by_features.goal_scores[by_features.goal_nodes[0]] == pytest.approx(1.0)  # the best cosine scores 1
+    # walked forward along the walk, with the colour term: the same absence call, the scores of
+    # the plain ranking moved to later nodes of their straight runs
+    from nolo.navigation.navigator import advance_scores
+
+    ahead = HierarchicalNavigator(place_model[0], goal_match="features", goal_advance=2)
+    ahead.reset(frames, own, labels.actions, context_static=labels.static)
+    assert ahead.goal_present == by_features.goal_present
+    np.testing.assert_allclose(ahead.goal_scores, advance_scores(by_features.goal_scores, by_features.map["forward"], 2))
+    coloured = HierarchicalNavigator(place_model[0], goal_match="features", goal_advance=2, goal_colour=0.5)
+    coloured.reset(frames, own, labels.actions, context_static=labels.static)
+    assert coloured.map["colour"].shape == (len(coloured.map["graph"].frames), 48)
+    assert coloured.goal_in_video and coloured.goal_scores.max() == pytest.approx(1.0)
+    with pytest.raises(ValueError, match="goal_advance"):
+        HierarchicalNavigator(place_model[0], goal_advance=-1)
     with pytest.raises(ValueError, match="goal_match"):
         HierarchicalNavigator(place_model[0], goal_match="nearest")
     with pytest.raises(ValueError, match="stall_window"):

@@ -85,6 +85,25 @@ class NavigatorConfig:
     the topological baseline's match) or "blend" (their product). "Goal not in this video"
     is the place model's call in all three. "features" finds the goal's success region for
     39.8 % of the unseen-room goals against 28.5 % for "place" (docs/results.md)."""
+    goal_advance: int = 0
+    """Walk the goal ranking this many nodes forward along the context walk: every node's score
+    goes to the node this many forward steps later on the same straight run (fewer where the
+    run ends at a turn or a blocked move), and a node no score reaches keeps the lowest score.
+    The context frame that looks most like the goal image usually shows the object from
+    farther than the goal image was taken (within 1 m, facing it), and the collector walks
+    straight on toward what it sees; 0: off. With "features" at 2, the best node is in the
+    success region for 46.8 % of the unseen-layout goals (38.7 % at 0) and 50.3 % of the
+    unseen-room goals (39.8 %), the object in view a little less often (61.1 / 69.9 % against
+    62.7 / 72.2 %; docs/results.md). Any `goal_match`; "goal not in this video" is unchanged."""
+    goal_colour: float = 0.0
+    """Weight of a distinctive-colour term added to the feature cosine ("features", "blend"):
+    the share of the goal image's hue-saturation bins (`colour_histograms`, each covering at
+    least 1 % of it) that a node's frame shows too, each bin weighted by the log of how much
+    more of the goal image than of the average frame it covers (colours common in the video
+    count nothing). 0: off. At 1.5 (chosen on the unseen layouts) with `goal_advance` 2 and
+    "features": success region 50.7 % of the unseen-layout goals and 55.6 % of the unseen-room
+    goals, the object in view 69.5 / 70.3 % (docs/results.md). It relies on the plain-coloured
+    objects of these houses."""
     goal_temperature: float = 0.05
     """Cosine gap to the best node that divides a node's feature score by e ("features", "blend")."""
     view_match: str = "blend"
@@ -152,6 +171,55 @@ class NavigatorConfig:
     """... walks as the collector does for this many steps, approach off, before it plans again."""
 
 
+COLOUR_BINS = (12, 4)  # hue x saturation bins of `colour_histograms`
+COLOUR_PRESENT = 0.01  # a goal image's colour counts when its bin covers at least this share of it
+
+
+def colour_histograms(images: np.ndarray, side: int = 48) -> np.ndarray:
+    """(N, H, W, 3) uint8 RGB -> (N, 12 * 4) share of each image's pixels per hue x saturation
+    bin, at ``side`` x ``side`` pixels; grey, white and dark pixels (saturation or value below
+    40 of 255) are in no bin."""
+    import cv2
+
+    nh, ns = COLOUR_BINS
+    out = np.zeros((len(images), nh * ns), dtype=np.float32)
+    for i, image in enumerate(images):
+        small = cv2.resize(np.ascontiguousarray(image), (side, side), interpolation=cv2.INTER_AREA)
+        hsv = cv2.cvtColor(small, cv2.COLOR_RGB2HSV).astype(np.int64)
+        keep = (hsv[..., 1] >= 40) & (hsv[..., 2] >= 40)
+        b = (hsv[..., 0] * nh // 180) * ns + np.minimum(hsv[..., 1] * ns // 256, ns - 1)
+        out[i] = np.bincount(b[keep], minlength=nh * ns)[: nh * ns] / float(side * side)
+    return out
+
+
+def colour_match(node_hist: np.ndarray, goal_hist: np.ndarray) -> np.ndarray:
+    """Per node, 0..1: how much of the goal image's distinctive colours its frame shows. A bin
+    covering at least COLOUR_PRESENT of the goal image weighs log(its share of the goal image /
+    its mean share of the frames), at least 0; the score is the weighted overlap
+    min(frame share, goal share) over the weighted goal shares (0 when no colour counts)."""
+    mean = node_hist.mean(0) + 1e-4
+    w = np.where(goal_hist >= COLOUR_PRESENT, np.log(np.maximum(goal_hist / mean, 1.0)), 0.0)
+    total = float((goal_hist * w).sum())
+    if total <= 0:
+        return np.zeros(len(node_hist))
+    return (np.minimum(node_hist, goal_hist[None]) * w).sum(1) / total
+
+
+def advance_scores(score: np.ndarray, forward: np.ndarray, steps: int) -> np.ndarray:
+    """Node scores moved ``steps`` nodes forward along the walk (NavigatorConfig.goal_advance):
+    node i's score goes to the node reached from i by at most ``steps`` moves straight on
+    (``forward[k]``: the move from node k to node k + 1 went straight on); where several
+    arrive, the best; a node none reaches gets the lowest score."""
+    score = np.asarray(score, dtype=np.float64)
+    forward = np.asarray(forward, dtype=bool)
+    to = np.arange(len(score))
+    for _ in range(int(steps)):
+        to = np.where(forward[to], np.minimum(to + 1, len(score) - 1), to)
+    out = np.full(len(score), score.min())
+    np.maximum.at(out, to, score)
+    return out
+
+
 def _option_value(key: str, default, value):
     """An option given as text (a probe's --set, a config file) in the type of its default:
     "false" is False for a switch, not the truth of a non-empty string."""
@@ -199,6 +267,8 @@ class HierarchicalNavigator:
         if cfg.stall_window < 2 or cfg.escape_steps < 0 or cfg.goal_temperature <= 0 or cfg.arrive_steps < 0:
             raise ValueError(f"need stall_window >= 2, escape_steps >= 0, goal_temperature > 0 and arrive_steps >= 0, "
                              f"got {cfg.stall_window}, {cfg.escape_steps}, {cfg.goal_temperature}, {cfg.arrive_steps}")
+        if cfg.goal_advance < 0 or cfg.goal_colour < 0:
+            raise ValueError(f"need goal_advance >= 0 and goal_colour >= 0, got {cfg.goal_advance}, {cfg.goal_colour}")
         if cfg.closure_candidates < 0:
             raise ValueError(f"closure_candidates must be >= 0 (0: every node), got {cfg.closure_candidates}")
         self.cfg = cfg
@@ -303,8 +373,12 @@ class HierarchicalNavigator:
             poses = correct_poses(walk.poses, steps, closures, self.turn)
         graph = ContextGraph(poses, walk.frames, self.cfg.graph)
         graph.add_closures(closures)
+        forward = np.zeros(len(walk.frames), dtype=bool)  # the move from each node to the next went straight on
+        forward[:-1] = actions[walk.frames[1:] - 1] == int(Action.MOVE_FORWARD)
         m = {"graph": graph, "mean": mean, "emb": emb, "closures": closures, "odometry": walk.poses,
-             "unit": torch.nn.functional.normalize(feats - mean, dim=1)}
+             "unit": torch.nn.functional.normalize(feats - mean, dim=1), "forward": forward}
+        if self.cfg.goal_colour > 0:
+            m["colour"] = colour_histograms(frames[walk.frames])
         self.map = m
         self._maps[key] = m
         while len(self._maps) > CACHE_SIZE:
@@ -355,7 +429,8 @@ class HierarchicalNavigator:
     def _goal_embedding(self, goal_image) -> torch.Tensor:
         from nolo.serving.policy import load_image
 
-        self.goal_features = self._features(load_image(goal_image))
+        self.goal_rgb = load_image(goal_image)
+        self.goal_features = self._features(self.goal_rgb)
         self.goal_unit = self._centred_unit(self.goal_features[0])
         return self._embed(self.goal_features)[0]
 
@@ -368,8 +443,13 @@ class HierarchicalNavigator:
         self.goal_embedding = e_goal
         score = place
         if self.cfg.goal_match in ("features", "blend"):
-            near_best = self._feature_match(self.goal_unit)
+            bonus = None
+            if self.cfg.goal_colour > 0 and "colour" in self.map:
+                bonus = self.cfg.goal_colour * colour_match(self.map["colour"], colour_histograms(self.goal_rgb[None])[0])
+            near_best = self._feature_match(self.goal_unit, bonus)
             score = near_best if self.cfg.goal_match == "features" else place * near_best
+        if self.cfg.goal_advance > 0:
+            score = advance_scores(score, self.map["forward"], self.cfg.goal_advance)
         order = np.argsort(-score)
         best = float(score[order[0]])
         keep = order[(score[order] >= self.cfg.goal_relative * best)][: self.cfg.max_goal_nodes]
@@ -565,10 +645,12 @@ class HierarchicalNavigator:
         """A frozen feature centred on the video's mean, at unit length (what every cosine here compares)."""
         return torch.nn.functional.normalize(feats - self.map["mean"], dim=0)
 
-    def _feature_match(self, unit: torch.Tensor) -> np.ndarray:
+    def _feature_match(self, unit: torch.Tensor, bonus: np.ndarray | None = None) -> np.ndarray:
         """Per node: exp(-(best cosine - its cosine) / goal_temperature) for a `_centred_unit`
-        feature; 1 at the most similar node."""
+        feature (plus ``bonus`` per node, when given); 1 at the most similar node."""
         cos = (self.map["unit"] @ unit).numpy()
+        if bonus is not None:
+            cos = cos + bonus
         return np.exp((cos - cos.max()) / self.cfg.goal_temperature)
 
     def _view_match(self, unit: torch.Tensor, e_obs: torch.Tensor) -> np.ndarray:
