@@ -2,7 +2,7 @@
 
     .venv/bin/python benchmarks/probes/goal_localisation.py DATASET [--family apartments] [--split unseen_room]
         [--descriptor thumbnail efficientnet_lite0] [--place-model runs/place.safetensors ...]
-        [--goal-match place features blend] [--image-size 128] [--max-scenes N]
+        [--goal-match place features blend] [--set goal_advance=2 ...] [--image-size 128] [--max-scenes N]
 
 A navigator that uses the context video must tell where in the video the goal object was
 seen. Each goal image of the split is matched to one context frame and the frame is scored
@@ -45,11 +45,12 @@ class PlaceMatcher:
     """Goal scores of the context frames from a place model, through the navigator's own map
     (nolo.navigation.HierarchicalNavigator.prepare / locate_goal): what NOLO-H plans with."""
 
-    def __init__(self, path: str, goal_steps: int, labels: str, feature_cache: Path | None, goal_match: str = "place"):
+    def __init__(self, path: str, goal_steps: int, labels: str, feature_cache: Path | None, goal_match: str = "place",
+                 options: dict | None = None):
         from nolo.navigation import HierarchicalNavigator
 
         self.nav = HierarchicalNavigator(path, goal_steps=goal_steps, feature_cache=feature_cache, num_threads=None,
-                                         goal_match=goal_match)
+                                         goal_match=goal_match, **(options or {}))
         self.labels = labels
 
     def scores(self, scene, images: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -109,6 +110,8 @@ def main(argv: list[str] | None = None) -> int:
                     help="'goal not in this video' below this best goal score")
     ap.add_argument("--goal-match", nargs="*", default=["place"], choices=["place", "features", "blend"],
                     help="how the navigator ranks nodes for the goal (NavigatorConfig.goal_match); one row each")
+    ap.add_argument("--set", nargs="*", default=[], metavar="KEY=VALUE",
+                    help="other NavigatorConfig fields for every place-model row (goal_advance=2 goal_colour=0.5)")
     ap.add_argument("--labels", default="dis", help="label set that gives the navigator's odometry")
     ap.add_argument("--image-size", type=int, default=128, help="side, pixels, frames are resized to for an encoder (cpu preset: 128)")
     ap.add_argument("--max-scenes", type=int, default=None)
@@ -127,10 +130,17 @@ def main(argv: list[str] | None = None) -> int:
     for p in args.place_model:
         if not Path(p).is_file():
             ap.error(f"place model not found: {p}")
+    options = {}
+    for kv in args.set:
+        key, eq, value = kv.partition("=")
+        if not eq or not key:
+            ap.error(f"--set takes KEY=VALUE, got {kv!r}")
+        options[key] = value
+    suffix = "".join(f",{k}={v}" for k, v in options.items())
     try:
         descriptors = {d: FrameDescriptor(d, image_size=args.image_size) for d in args.descriptor}
         cache = root / ".nolo_cache" / "navigator"
-        places = {f"place:{Path(p).stem}:{gm}": PlaceMatcher(p, args.goal_steps, args.labels, cache, gm)
+        places = {f"place:{Path(p).stem}:{gm}{suffix}": PlaceMatcher(p, args.goal_steps, args.labels, cache, gm, options)
                   for p in args.place_model for gm in args.goal_match}
     except ValueError as exc:
         ap.error(str(exc))
