@@ -43,3 +43,20 @@ def test_particles_follow_a_robot_walking_the_walk_and_a_refused_move_moves_none
     assert math.hypot(ex - x, ey - y) < 1.0
     assert abs(np.angle(np.exp(1j * (eh - h)))) < TURN / 2
     assert margin > 0
+
+
+def test_a_view_matching_few_nodes_weighs_particles_as_the_full_grid_does():
+    """observe() fills its look-up grid from the matching nodes alone when few match (the
+    navigator's view_candidates); the particles' weights are those of the full grid."""
+    rng = np.random.default_rng(0)
+    poses = np.c_[rng.uniform(0, 12, (200, 2)), rng.integers(0, 12, 200) * math.pi / 6]
+    sparse, full = ParticleLocaliser(poses, math.pi / 6), ParticleLocaliser(poses, math.pi / 6)
+    for _ in range(5):
+        match = np.zeros(200)
+        some = rng.choice(200, 20, replace=False)
+        match[some] = rng.random(20)
+        sparse.observe(match)
+        # the same values, with every node given a tiny match: the full grid's path
+        full.observe(np.where(match > 0, match, 0.0) + np.where(match > 0, 0.0, 1e-300))
+    assert np.allclose(sparse.logw, full.logw, rtol=0, atol=1e-12)
+    assert sparse.logw.max() > full.logw.min()  # the matching nodes' particles gained weight
