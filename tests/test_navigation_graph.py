@@ -99,6 +99,10 @@ def test_plan_with_goal_costs_prefers_the_confident_goal():
     dist, _ = g.plan([0, 20], goal_costs=[0.0, 50.0])
     assert dist[15] == pytest.approx(15.0)  # 15 steps to goal 0 beats 5 + 50 to goal 20
     assert g.waypoint(15, g.plan([0])[1], lookahead=3.0) == 12
+    # a negative or infinite start cost would make Dijkstra's answer meaningless
+    for bad in ([0.0, -1.0], [0.0, np.inf], [0.0]):
+        with pytest.raises(ValueError, match="finite cost"):
+            g.plan([0, 20], goal_costs=bad)
 
 
 def test_plan_needs_a_goal():

@@ -106,9 +106,12 @@ class ContextGraph:
             dist, pred, _ = dijkstra(self.adjacency, directed=False, indices=goal_nodes, min_only=True,
                                      return_predecessors=True)
             return dist, pred
+        goal_costs = np.asarray(goal_costs, dtype=np.float64)
+        if goal_costs.shape != goal_nodes.shape or not np.all(np.isfinite(goal_costs) & (goal_costs >= 0)):
+            raise ValueError(f"plan needs one finite cost >= 0 per goal node, got {goal_costs}")
         # a virtual source joined to every goal node by its start cost
         n = self.n
-        extra = coo_matrix((np.asarray(goal_costs, float) + 1e-9, (np.full(len(goal_nodes), n), goal_nodes)), shape=(n + 1, n + 1))
+        extra = coo_matrix((goal_costs + 1e-9, (np.full(len(goal_nodes), n), goal_nodes)), shape=(n + 1, n + 1))
         adj = self.adjacency.copy()
         adj.resize((n + 1, n + 1))
         adj = (adj + extra + extra.T).tocsr()

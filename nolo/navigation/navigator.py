@@ -543,8 +543,10 @@ class HierarchicalNavigator:
             self.cost, self.pred = None, None
             return
         conf = self.goal_scores[self.active_goals]
-        # a less likely goal node counts as farther: -log of its score relative to the best, in steps
-        start = 4.0 * np.log(conf.max() / np.maximum(conf, 1e-6))
+        # a less likely goal node counts as farther: -log of its score relative to the best, in
+        # steps, at most -log(1e-6) (never negative: the next best nodes' scores can all be tiny)
+        top = float(conf.max())
+        start = 4.0 * np.log(top / np.maximum(conf, 1e-6 * top)) if top > 0 else np.zeros(len(conf))
         self.cost, self.pred = self.map["graph"].plan(self.active_goals, start)
 
     # ------------------------------------------------------------------ acting
