@@ -83,7 +83,7 @@ def test_goal_not_in_video_for_a_goal_of_another_scene(place_model, two_room_dat
     nav.reset(frames, other.goal_image(other.goals[0]), labels.actions, context_static=labels.static)
     assert not nav.goal_in_video
     # nodes ranked by the centred frozen features instead: the same map, the same absence call
-    by_features = HierarchicalNavigator(place_model[0], goal_match="features")
+    by_features = HierarchicalNavigator(place_model[0], goal_match="features", goal_advance=0, goal_colour=0.0)
     by_features.reset(frames, own, labels.actions, context_static=labels.static)
     assert by_features.goal_in_video and 1 <= len(by_features.goal_nodes) <= by_features.cfg.max_goal_nodes
     assert by_features.goal_scores[by_features.goal_nodes[0]] == pytest.approx(1.0)  # the best cosine scores 1
@@ -91,7 +91,7 @@ def test_goal_not_in_video_for_a_goal_of_another_scene(place_model, two_room_dat
     # the plain ranking moved to later nodes of their straight runs
     from nolo.navigation.navigator import advance_scores
 
-    ahead = HierarchicalNavigator(place_model[0], goal_match="features", goal_advance=2)
+    ahead = HierarchicalNavigator(place_model[0], goal_match="features", goal_advance=2, goal_colour=0.0)
     ahead.reset(frames, own, labels.actions, context_static=labels.static)
     assert ahead.goal_present == by_features.goal_present
     np.testing.assert_allclose(ahead.goal_scores, advance_scores(by_features.goal_scores, by_features.map["forward"], 2))
@@ -159,7 +159,11 @@ def test_episodes_stepped_together_equal_one_at_a_time(sim, nav_rooms_spec, plac
     # the last four episodes ran on the four navigators: each one's trace is its episode's alone
     assert sorted(len(n.trace) for n in navs) == sorted(len(t) for t in traces[-4:])
     # the place model scored the view against its 16 most similar nodes only
-    assert 0 < (nav._view_match(nav._centred_unit(nav.last_features[0]), nav._embed(nav.last_features)[0]) > 0).sum() <= 16
+    import torch
+
+    with torch.no_grad():
+        match = nav._view_match(nav._centred_unit(nav.last_features[0]), nav._embed(nav.last_features)[0])
+    assert 0 < (match > 0).sum() <= 16
     with pytest.raises(ValueError, match="one observation per navigator"):
         HierarchicalNavigator.act_together(navs, [scene.frames()[0]])
     with pytest.raises(ValueError, match="reset"):

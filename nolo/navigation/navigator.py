@@ -89,25 +89,27 @@ class NavigatorConfig:
     the topological baseline's match) or "blend" (their product). "Goal not in this video"
     is the place model's call in all three. "features" finds the goal's success region for
     39.8 % of the unseen-room goals against 28.5 % for "place" (docs/results.md)."""
-    goal_advance: int = 0
+    goal_advance: int = 2
     """Walk the goal ranking this many nodes forward along the context walk: every node's score
     goes to the node this many forward steps later on the same straight run (fewer where the
     run ends at a turn or a blocked move), and a node no score reaches keeps the lowest score.
     The context frame that looks most like the goal image usually shows the object from
     farther than the goal image was taken (within 1 m, facing it), and the collector walks
-    straight on toward what it sees; 0: off. With "features" at 2, the best node is in the
+    straight on toward what it sees; 0: off. With "features" at 2 (the default), the best node is in the
     success region for 46.8 % of the unseen-layout goals (38.7 % at 0) and 50.3 % of the
     unseen-room goals (39.8 %), the object in view a little less often (61.1 / 69.9 % against
     62.7 / 72.2 %; docs/results.md). Any `goal_match`; "goal not in this video" is unchanged."""
-    goal_colour: float = 0.0
+    goal_colour: float = 1.5
     """Weight of a distinctive-colour term added to the feature cosine ("features", "blend"):
     the share of the goal image's hue-saturation bins (`colour_histograms`, each covering at
     least 1 % of it) that a node's frame shows too, each bin weighted by the log of how much
     more of the goal image than of the average frame it covers (colours common in the video
     count nothing). 0: off. At 1.5 (chosen on the unseen layouts) with `goal_advance` 2 and
     "features": success region 50.7 % of the unseen-layout goals and 55.6 % of the unseen-room
-    goals, the object in view 69.5 / 70.3 % (docs/results.md). It relies on the plain-coloured
-    objects of these houses."""
+    goals, the object in view 69.5 / 70.3 % (docs/results.md); with both (the defaults) NOLO-H
+    reaches 22 / 25 / 23 of the apartments' 45 random-start goals against 21 / 25 / 19 without
+    (3 seeds). It relies on the plain-coloured objects of these houses: 0 for videos whose
+    objects share the colours of their surroundings."""
     goal_temperature: float = 0.05
     """Cosine gap to the best node that divides a node's feature score by e ("features", "blend")."""
     view_match: str = "blend"
