@@ -1,5 +1,6 @@
-"""What would stepping several NOLO-H episodes together in one worker buy? The parts of a step,
-timed at batch 1 and batched, on one core, against the random policy's step.
+"""The parts of a NOLO-H step, timed at batch 1 and batched, on one core, against the random
+policy's step: what stepping several episodes together in one worker can buy (the real thing,
+timed: bench_vectorised.py).
 
     .venv/bin/python benchmarks/speed/bench_batching.py PLACE_MODEL DATASET [--scene ID] [--batches 1 2 4 8 16]
 
