@@ -25,15 +25,6 @@ import time
 from pathlib import Path
 
 
-def _value(text: str):
-    for cast in (int, float):
-        try:
-            return cast(text)
-        except ValueError:
-            pass
-    return text
-
-
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("place_model")
@@ -51,6 +42,8 @@ def main(argv: list[str] | None = None) -> int:
         ap.error(f"dataset folder not found: {args.dataset}")
     if args.episodes < 1 or args.max_steps < 1 or args.batch < 1:
         ap.error("--episodes, --max-steps and --batch must be >= 1")
+    from nolo.evaluation.methods import _value  # JSON values, as method specs: true / false, numbers
+
     options = {k: _value(v) for k, v in (kv.split("=", 1) for kv in args.set if "=" in kv)}
     if len(options) != len(args.set):
         ap.error(f"--set takes KEY=VALUE pairs, got {args.set}")
