@@ -372,9 +372,13 @@ def train_place(
     seed: int = typer.Option(0, help="Seed of the initialisation and the pair draws."),
     labels: str = typer.Option("dis", help="Label set that gives the pseudo-odometry."),
     split: str = typer.Option("train", help="Scenes of this split of every dataset."),
+    image_size: int = typer.Option(128, help="Side (px) frames are resized to before the frozen encoder (32..512)."),
 ) -> None:
     """Train the place model of the hierarchical navigator (NOLO-H) on context videos and pseudo labels."""
+    import dataclasses
+
     from nolo.data.dataset import DatasetError
+    from nolo.model.place_model import PlaceModelConfig
     from nolo.training.place import PlaceTrainConfig, train_place_model
     from nolo.validation import check_int, check_name, check_output_file
 
@@ -382,8 +386,10 @@ def train_place(
         check_int("--steps", steps, 1)
         check_int("--batch-size", batch_size, 8)
         check_name("--labels", labels)
+        check_int("--image-size", image_size, 32, 512)
         check_output_file(out, "--out")
-        cfg = PlaceTrainConfig(steps=steps, batch_size=batch_size, seed=seed, labels=labels, split=split)
+        model = dataclasses.replace(PlaceModelConfig(), image_size=image_size)
+        cfg = PlaceTrainConfig(model=model, steps=steps, batch_size=batch_size, seed=seed, labels=labels, split=split)
         train_place_model([str(d) for d in data], out, cfg)
     except (ValueError, DatasetError) as exc:
         _fail(str(exc))

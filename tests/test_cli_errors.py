@@ -371,6 +371,7 @@ def test_clear_errors_come_before_any_folder_or_file(test_dataset, tmp_path):
         (["train", "--data", test_dataset, "--run", out, "train.labels=../x", "train.split=unseen_room"], "train.labels"),
         (["label", test_dataset, "--backend", "nope"], "unknown labeling backend"),
         (["label", test_dataset, "--split", "nope"], "no scenes of split"),
+        (["train-place", "--data", test_dataset, "--out", out / "p.safetensors", "--image-size", "8"], "--image-size must be in 32..512"),
     ]
     for args, match in cases:
         assert_one_line_error(args, match=match)

@@ -120,6 +120,14 @@ def test_resize_frames():
         E.resize_frames(frames[..., 0], 32)
 
 
+def test_resize_frames_in_uint8_is_within_one_grey_level_of_float_and_the_same_alone():
+    frames = np.random.default_rng(1).integers(0, 256, (5, 224, 224, 3), dtype=np.uint8)
+    fast = E.resize_frames(frames, 128)
+    slow = E.resize_frames(torch.as_tensor(frames).float(), 128)  # the float path
+    assert (fast.int() - slow.int()).abs().max() <= 1
+    assert torch.equal(E.resize_frames(frames[2:3], 128)[0], fast[2])  # one frame alone: the same bytes
+
+
 class _FakeScene:
     def __init__(self, n):
         self.scene_id, self.num_frames, self.calls = "tiny-a", n, 0

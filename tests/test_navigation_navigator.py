@@ -139,10 +139,10 @@ def test_episodes_stepped_together_equal_one_at_a_time(sim, nav_rooms_spec, plac
     scene = Dataset(two_room_data).scenes()[0]
     sim.load_scene(nav_rooms_spec)
     labels = scene.labels("ground_truth")
-    # the nearest goals first: those episodes end early and free their slots for the rest
+    # the nearest goals first, and STOP once the view is this much like the goal: some episodes end early and free their slots
     episodes = sorted(scene.episodes("random") + scene.episodes("trajectory"), key=lambda e: e.geodesic_distance)[:6]
     cfg = RunConfig(max_steps=80)
-    nav = HierarchicalNavigator(place_model[0], stop_threshold=0.7, view_candidates=16)
+    nav = HierarchicalNavigator(place_model[0], stop_threshold=0.7, stop_cosine=0.5, view_candidates=16)
     assert can_step_together(nav)
     alone, traces = [], []
     for ep in episodes:
@@ -155,9 +155,10 @@ def test_episodes_stepped_together_equal_one_at_a_time(sim, nav_rooms_spec, plac
     for a, b in zip(alone, together, strict=True):
         a.pop("seconds"), b.pop("seconds")
         assert a == b
-    assert any(r["tl"] < cfg.max_steps for r in alone), "some episode should end early and free its slot"
-    # the last four episodes ran on the four navigators: each one's trace is its episode's alone
-    assert sorted(len(n.trace) for n in navs) == sorted(len(t) for t in traces[-4:])
+    assert any(r["tl"] < cfg.max_steps for r in alone), "some episode should end early (a STOP) and free its slot"
+    # each navigator's trace is that of the last episode it ran, step for step as alone
+    last = [next((i for i, t in enumerate(traces) if t == n.trace), None) for n in navs]
+    assert None not in last and len(set(last)) == len(navs), last
     # the place model scored the view against its 16 most similar nodes only
     import torch
 
@@ -243,3 +244,23 @@ def test_navigator_switches_given_as_text_read_false_as_false():
     assert _option_value("lookahead", 2.0, "3") == 3.0
     with pytest.raises(ValueError, match="plan_around"):
         _option_value("plan_around", True, "maybe")
+
+
+def test_a_read_only_video_given_again_is_not_hashed_again(monkeypatch):
+    import nolo.navigation.navigator as navmod
+
+    nav = object.__new__(navmod.HierarchicalNavigator)
+    nav._last_video = None
+    calls = []
+    monkeypatch.setattr(navmod, "content_digest", lambda a: calls.append(1) or str(a.sum()))
+    frames = np.zeros((3, 4, 4, 3), np.uint8)
+    nav._video_digest(frames), nav._video_digest(frames)
+    assert len(calls) == 2  # writeable: it may have changed, hashed every time
+    frames[0, 0, 0, 0] = 7
+    assert nav._video_digest(frames) == "7"
+    frames.flags.writeable = False
+    nav._video_digest(frames), nav._video_digest(frames)
+    assert len(calls) == 4  # read-only: once
+    view = frames[:2]  # read-only but not its own bytes: hashed every time
+    nav._video_digest(view), nav._video_digest(view)
+    assert len(calls) == 6

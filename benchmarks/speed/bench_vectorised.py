@@ -2,7 +2,7 @@
 the random policy, on the same episodes, in one process on one core.
 
     .venv/bin/python benchmarks/speed/bench_vectorised.py PLACE_MODEL DATASET [--scene ID]
-        [--episodes 8] [--max-steps 150] [--batch 8] [--set view_candidates=64 ...]
+        [--episodes 8] [--max-steps 150] [--batch 8] [--repeats 3] [--set view_candidates=64 ...]
 
 What an evaluation worker does (nolo.evaluation.scheduling.run_chunk), timed:
 
@@ -14,8 +14,9 @@ What an evaluation worker does (nolo.evaluation.scheduling.run_chunk), timed:
 
 The map of the video is prepared before the clock starts (a worker prepares it once per
 scene). The records of the two NOLO-H runs are compared field by field (all but the wall
-time): vectorised evaluation must give exactly the results of one at a time. On a machine
-shared with other jobs compare only the numbers of one run.
+time): vectorised evaluation must give exactly the results of one at a time. The three runs
+are repeated `--repeats` times in turn, so a machine whose speed drifts over minutes slows
+all three alike; the ratios are given per round (median, and the range).
 """
 
 from __future__ import annotations
@@ -33,6 +34,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--episodes", type=int, default=8, help="episodes of the scene, both protocols in turn")
     ap.add_argument("--max-steps", type=int, default=150, help="step budget per episode")
     ap.add_argument("--batch", type=int, default=8, help="episodes stepped together")
+    ap.add_argument("--repeats", type=int, default=3, help="rounds of the three runs, in turn")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--set", nargs="*", default=[], metavar="KEY=VALUE", help="navigator options (NavigatorConfig fields)")
     args = ap.parse_args(argv)
@@ -40,8 +42,8 @@ def main(argv: list[str] | None = None) -> int:
         ap.error(f"place model not found: {args.place_model}")
     if not Path(args.dataset).is_dir():
         ap.error(f"dataset folder not found: {args.dataset}")
-    if args.episodes < 1 or args.max_steps < 1 or args.batch < 1:
-        ap.error("--episodes, --max-steps and --batch must be >= 1")
+    if min(args.episodes, args.max_steps, args.batch, args.repeats) < 1:
+        ap.error("--episodes, --max-steps, --batch and --repeats must be >= 1")
     from nolo.evaluation.methods import _value  # JSON values, as method specs: true / false, numbers
 
     options = {k: _value(v) for k, v in (kv.split("=", 1) for kv in args.set if "=" in kv)}
@@ -64,6 +66,7 @@ def main(argv: list[str] | None = None) -> int:
         ap.error(str(exc))
     eps = [e for pair in zip(scene.episodes("random"), scene.episodes("trajectory")) for e in pair][: args.episodes]
     labels, frames = scene.labels("dis"), scene.frames()
+    frames.flags.writeable = False  # as the evaluator keeps it (nolo.evaluation.scheduling): hashed once
     sim = make_simulator(scene.backend, scene.simulator_config)
     sim.load_scene(get_backend(scene.backend).scene(scene.scene_id))
     cfg = RunConfig(max_steps=args.max_steps, record_path=True)
@@ -75,28 +78,33 @@ def main(argv: list[str] | None = None) -> int:
         out = fn()
         return out, time.perf_counter() - t0, time.process_time() - c0
 
-    rand, t_rand, c_rand = timed(lambda: [run_episode(sim, RandomPolicy(args.seed), scene, e, frames, None, cfg, args.seed)
-                                          for e in eps])
-    alone, t_alone, c_alone = timed(lambda: [run_episode(sim, nav, scene, e, frames, actions, cfg, args.seed) for e in eps])
     navs = [nav] + [nav.spawn() for _ in range(min(args.batch, len(eps)) - 1)]
-    together, t_tog, c_tog = timed(lambda: run_episodes(sim, navs, scene, eps, frames, actions, cfg, args.seed))
+    runs = {"random policy, one at a time": lambda: [run_episode(sim, RandomPolicy(args.seed), scene, e, frames, None, cfg, args.seed) for e in eps],
+            "NOLO-H, one at a time": lambda: [run_episode(sim, nav, scene, e, frames, actions, cfg, args.seed) for e in eps],
+            f"NOLO-H, {len(navs)} together": lambda: run_episodes(sim, navs, scene, eps, frames, actions, cfg, args.seed)}
+    rounds = []  # per round: name -> (records, wall, cpu)
+    for _ in range(args.repeats):
+        rounds.append({name: timed(fn) for name, fn in runs.items()})
     sim.close()
 
-    same = all({k: v for k, v in a.items() if k != "seconds"} == {k: v for k, v in b.items() if k != "seconds"}
-               for a, b in zip(alone, together, strict=True))
-    steps_rand = sum(r["tl"] for r in rand)
-    steps_nav = sum(r["tl"] for r in alone)
-    ref = steps_rand / t_rand
+    def records(name):
+        return [[{k: v for k, v in r.items() if k != "seconds"} for r in rnd[name][0]] for rnd in rounds]
+
+    names = list(runs)
+    same = all(a == records(names[1])[0] for a in records(names[1]) + records(names[2]))
+    steps = {name: sum(r["tl"] for r in rounds[0][name][0]) for name in names}
     print(f"{scene.scene_id}: {len(eps)} episodes (both protocols), at most {args.max_steps} steps, "
-          f"{len(frames)}-frame video; 1 torch thread; options {options or 'default'}\n")
-    print("| run | steps | wall (s) | CPU (s) | ms / step | steps / s | x random |\n|---|---|---|---|---|---|---|")
-    for name, steps, wall, cpu in (("random policy, one at a time", steps_rand, t_rand, c_rand),
-                                   ("NOLO-H, one at a time", steps_nav, t_alone, c_alone),
-                                   (f"NOLO-H, {len(navs)} together", steps_nav, t_tog, c_tog)):
-        print(f"| {name} | {steps} | {wall:.1f} | {cpu:.1f} | {1000 * wall / steps:.2f} | {steps / wall:.1f} | "
-              f"{steps / wall / ref:.2f} |")
-    succ = sum(r["success"] for r in alone)
-    print(f"\nNOLO-H records equal together and one at a time (all fields but the wall time): {same}; "
+          f"{len(frames)}-frame video; 1 torch thread; {args.repeats} rounds; options {options or 'default'}\n")
+    print("| run | steps | wall (s) | CPU (s) | ms / step | steps / s | x random (median of rounds, range) |\n|---|---|---|---|---|---|---|")
+    for name in names:
+        wall = sum(rnd[name][1] for rnd in rounds)
+        cpu = sum(rnd[name][2] for rnd in rounds)
+        n = steps[name] * args.repeats
+        ratio = sorted((steps[name] / rnd[name][1]) / (steps[names[0]] / rnd[names[0]][1]) for rnd in rounds)
+        print(f"| {name} | {n:.0f} | {wall:.1f} | {cpu:.1f} | {1000 * wall / n:.2f} | {n / wall:.1f} | "
+              f"{ratio[len(ratio) // 2]:.2f} ({ratio[0]:.2f}-{ratio[-1]:.2f}) |")
+    succ = sum(r["success"] for r in rounds[0][names[1]][0])
+    print(f"\nNOLO-H records equal together and one at a time, in every round (all fields but the wall time): {same}; "
           f"{succ} of {len(eps)} episodes reached the goal")
     return 0 if same else 1
 

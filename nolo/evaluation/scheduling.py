@@ -60,6 +60,7 @@ def _context(scene: SceneRecord, labels: str | None):
     key = (scene.path, labels)
     if _state.get("context_key") != key:
         frames = scene.frames()
+        frames.flags.writeable = False  # shared by every episode of the scene: nothing may edit it
         actions = scene.labels(labels).actions if labels else None
         _state["context_key"], _state["context"] = key, (frames, actions)
     return _state["context"]

@@ -248,21 +248,32 @@ def build_goal_encoder(name: str, weights: str | os.PathLike | None = None) -> F
 # --------------------------------------------------------------------------- images and features
 
 
-def resize_frames(frames: np.ndarray | Tensor, size: int, chunk: int = 32) -> Tensor:
+RESIZE_VERSION = "u8"
+"""How `resize_frames` resamples, part of every feature cache's file name: features of frames
+resized another way are never mixed with these."""
+
+
+def resize_frames(frames: np.ndarray | Tensor, size: int, chunk: int = 256) -> Tensor:
     """(N, H, W, 3) uint8 frames -> (N, 3, size, size) uint8 (bilinear, antialiased).
 
-    Resized ``chunk`` frames at a time: each frame is resized on its own, so the result is the
-    same, and a 900-frame video never needs its float copy whole (2x faster, 1/30 the memory)."""
+    uint8 frames are resampled in uint8 on their channels-last layout (PyTorch's vectorised
+    path: 10x faster than going through float, within one grey level of it); other dtypes go
+    through float. Each frame is resized on its own, ``chunk`` frames at a time, so the bytes do
+    not depend on how many frames come together."""
     x = torch.as_tensor(np.asarray(frames)) if not isinstance(frames, Tensor) else frames
     if x.ndim != 4 or x.shape[-1] != 3:
         raise ValueError(f"frames must be (N, H, W, 3), got {tuple(x.shape)}")
-    x = x.permute(0, 3, 1, 2)
+    x = x.permute(0, 3, 1, 2)  # channels-last strides, no copy
     if x.shape[-2:] == (size, size):
         return x.contiguous()
     out = torch.empty((x.shape[0], 3, size, size), dtype=torch.uint8, device=x.device)
     for i in range(0, x.shape[0], chunk):
-        part = F.interpolate(x[i:i + chunk].float(), size=(size, size), mode="bilinear", antialias=True, align_corners=False)
-        out[i:i + chunk] = part.round().clamp(0, 255).to(torch.uint8)
+        part = x[i:i + chunk]
+        if part.dtype == torch.uint8:
+            out[i:i + chunk] = F.interpolate(part, size=(size, size), mode="bilinear", antialias=True, align_corners=False)
+        else:
+            part = F.interpolate(part.float(), size=(size, size), mode="bilinear", antialias=True, align_corners=False)
+            out[i:i + chunk] = part.round().clamp(0, 255).to(torch.uint8)
     return out
 
 
@@ -302,7 +313,7 @@ class FeatureCache:
         self.root = Path(root)
 
     def path(self, scene_id: str, encoder: str, size: int, weights: str | None = None) -> Path:
-        return self.root / f"{scene_id}__{encoder}-{weights_fingerprint(weights)}__{size}px.safetensors"
+        return self.root / f"{scene_id}__{encoder}-{weights_fingerprint(weights)}__{size}px-{RESIZE_VERSION}.safetensors"
 
     def cached(self, scene, encoder_name: str, size: int, weights: str | None) -> Tensor | None:
         """The cached (N, D) features of ``scene``, or None when there are none (or stale ones)."""

@@ -301,6 +301,7 @@ class HierarchicalNavigator:
         self.label_backend = label_backend
         self.rng = np.random.default_rng(self.seed)
         self._maps: OrderedDict[str, dict] = OrderedDict()
+        self._last_video: tuple[np.ndarray, str] | None = None  # (read-only frames, their digest)
         self.local = None
         if local_policy is not None:
             from nolo.serving.policy import NoloPolicy
@@ -327,10 +328,10 @@ class HierarchicalNavigator:
         from safetensors.torch import load_file, save_file
 
         m = self.mcfg
-        from nolo.model.encoders import weights_fingerprint
+        from nolo.model.encoders import RESIZE_VERSION, weights_fingerprint
 
         which = digest if len(index) == len(frames) else f"{digest}-{content_digest(np.asarray(index, np.int64))}"
-        path = self.feature_cache / f"{which}__{m.encoder}-{weights_fingerprint(m.encoder_weights)}__{m.image_size}px.safetensors"
+        path = self.feature_cache / f"{which}__{m.encoder}-{weights_fingerprint(m.encoder_weights)}__{m.image_size}px-{RESIZE_VERSION}.safetensors"
         if path.is_file():
             try:
                 feats = load_file(str(path))["features"]
@@ -355,7 +356,7 @@ class HierarchicalNavigator:
         from nolo.serving.policy import load_video
 
         frames = load_video(context_frames)
-        frames_key = content_digest(frames)  # hashed once: the map cache and the feature cache both key on it
+        frames_key = self._video_digest(frames)  # the map cache and the feature cache both key on it
         key = frames_key if context_actions is None else frames_key + content_digest(np.asarray(context_actions, np.int64))
         if key in self._maps:
             self._maps.move_to_end(key)
@@ -398,6 +399,18 @@ class HierarchicalNavigator:
         while len(self._maps) > CACHE_SIZE:
             self._maps.popitem(last=False)
         return m
+
+    def _video_digest(self, frames: np.ndarray) -> str:
+        """`content_digest` of the video. The same read-only array given again (an evaluator's
+        video, episode after episode: 0.1 s a time for 900 frames) is not hashed again; it owns
+        its bytes and cannot be written, so they are the ones hashed."""
+        last = self._last_video
+        if last is not None and last[0] is frames and not frames.flags.writeable:
+            return last[1]
+        key = content_digest(frames)
+        fixed = not frames.flags.writeable and frames.flags.owndata
+        self._last_video = (frames, key) if fixed else None
+        return key
 
     @torch.no_grad()
     def _visual_closures(self, emb: torch.Tensor) -> np.ndarray:
