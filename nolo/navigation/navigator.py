@@ -403,7 +403,8 @@ class HierarchicalNavigator:
     def _video_digest(self, frames: np.ndarray) -> str:
         """`content_digest` of the video. The same read-only array given again (an evaluator's
         video, episode after episode: 0.1 s a time for 900 frames) is not hashed again; it owns
-        its bytes and cannot be written, so they are the ones hashed."""
+        its bytes and cannot be written, so they are the ones hashed. The navigator keeps a
+        reference to that one array until another video comes."""
         last = self._last_video
         if last is not None and last[0] is frames and not frames.flags.writeable:
             return last[1]
