@@ -91,7 +91,8 @@ def main(argv: list[str] | None = None) -> int:
         return [[{k: v for k, v in r.items() if k != "seconds"} for r in rnd[name][0]] for rnd in rounds]
 
     names = list(runs)
-    same = all(a == records(names[1])[0] for a in records(names[1]) + records(names[2]))
+    first = records(names[1])[0]
+    same = all(a == first for a in records(names[1]) + records(names[2]))
     steps = {name: sum(r["tl"] for r in rounds[0][name][0]) for name in names}
     print(f"{scene.scene_id}: {len(eps)} episodes (both protocols), at most {args.max_steps} steps, "
           f"{len(frames)}-frame video; 1 torch thread; {args.repeats} rounds; options {options or 'default'}\n")

@@ -327,11 +327,11 @@ class HierarchicalNavigator:
             return self._features(frames[index])
         from safetensors.torch import load_file, save_file
 
-        m = self.mcfg
-        from nolo.model.encoders import RESIZE_VERSION, weights_fingerprint
+        from nolo.model.encoders import FeatureCache
 
+        m = self.mcfg
         which = digest if len(index) == len(frames) else f"{digest}-{content_digest(np.asarray(index, np.int64))}"
-        path = self.feature_cache / f"{which}__{m.encoder}-{weights_fingerprint(m.encoder_weights)}__{m.image_size}px-{RESIZE_VERSION}.safetensors"
+        path = FeatureCache(self.feature_cache).path(which, m.encoder, m.image_size, m.encoder_weights)  # its file naming
         if path.is_file():
             try:
                 feats = load_file(str(path))["features"]
