@@ -294,3 +294,37 @@ def test_heading_cues_score_the_heading_each_cue_ranks_first():
 def test_heading_cues_refuse_a_missing_place_model_in_one_line(tmp_path):
     out = run_script("heading_cues.py", tmp_path / "none.safetensors", tmp_path)
     assert_one_line_error(out, "place model not found")
+
+
+@pytest.mark.parametrize("args, message", [(["nowhere", "--head", "descriptor"], "dataset folder not found"),
+                                           (["{root}", "--head", "descriptor", "--steps", "0"], "--steps and --max-scenes must be >= 1"),
+                                           (["{root}", "--head", "descriptor"], "need at least 2 apartments train scenes"),
+                                           (["{root}", "--head", "descriptor", "--family", "tiny", "--split", "test"],
+                                            "no tiny scenes of split 'test'")])
+def test_learned_place_refuses_bad_arguments_in_one_line(tiny, args, message):
+    root, _ = tiny
+    out = run_script("learned_place.py", *[a.format(root=root) for a in args])
+    assert_one_line_error(out, message)
+
+
+@pytest.fixture(scope="module")
+def two_small_houses(sim, tmp_path_factory):
+    """Two short apartments walks (training scenes), collected and labelled as a user would."""
+    from nolo.data.collect import CollectConfig, collect_scene
+    from nolo.simulator.scenes import generate_scene
+
+    root = tmp_path_factory.mktemp("houses")
+    for layout in (1, 2):
+        collect_scene(sim, generate_scene("apartments", 1, layout), root, CollectConfig(num_frames=120, rollouts=2, goal_views=2))
+    out = subprocess.run([sys.executable, "-m", "nolo.cli", "label", str(root)], capture_output=True, text=True, timeout=300)
+    assert out.returncode == 0, out.stderr
+    return root
+
+
+@pytest.mark.parametrize("head, table", [("descriptor", "| learned descriptor |"), ("relative-pose", "| off the walk |")])
+def test_learned_place_trains_and_scores_both_heads(two_small_houses, tmp_path, head, table):
+    out = run_script("learned_place.py", two_small_houses, "--head", head, "--split", "train", "--poses", "3",
+                     "--steps", "2", "--map-cache", tmp_path / "maps")
+    assert out.returncode == 0, out.stderr
+    assert table in out.stdout and "6 random views of 2 apartments train scenes" in out.stdout
+    assert len(list((tmp_path / "maps").glob("*.safetensors"))) == 2  # the feature maps are kept, one file a video
