@@ -321,7 +321,8 @@ def two_small_houses(sim, tmp_path_factory):
     return root
 
 
-@pytest.mark.parametrize("head, table", [("descriptor", "| learned descriptor |"), ("relative-pose", "| off the walk |")])
+@pytest.mark.parametrize("head, table", [("descriptor", "| learned descriptor |"), ("cnn", "| CNN trained on the videos |"),
+                                         ("relative-pose", "| off the walk |")])
 def test_learned_place_trains_and_scores_both_heads(two_small_houses, tmp_path, head, table):
     out = run_script("learned_place.py", two_small_houses, "--head", head, "--split", "train", "--poses", "3",
                      "--steps", "2", "--map-cache", tmp_path / "maps")

@@ -1,6 +1,6 @@
 """Can a head trained on the training videos place a random view better than the frozen features?
 
-    .venv/bin/python benchmarks/probes/learned_place.py DATASET --head descriptor|relative-pose
+    .venv/bin/python benchmarks/probes/learned_place.py DATASET --head descriptor|cnn|relative-pose
         [--family apartments] [--split unseen_room] [--poses 100] [--steps 1500] [--seed 0]
         [--map-cache DIR] [--max-scenes N]
 
@@ -18,6 +18,10 @@ navigable views of the evaluation scenes (seeded, rendered), as view_retrieval.p
                     and two turns. Printed: the best frame right (taken within 1 m and 45 deg of
                     the view), of the views some frame could be right for, by the cosine, by the
                     descriptor and by their sum (cosine / 0.05 + similarity / 0.07), and the top 5.
+    cnn             the same contrastive training, but of a small CNN on the frames' pixels
+                    (64 px, centred on the video's mean frame; four stride-2 3x3 convolutions with
+                    batch norm, 32-128 channels, a 256-d unit vector): no pretrained encoder.
+                    Printed as for the descriptor.
     relative-pose   where the view stands relative to a context frame: a pair MLP over both
                     pooled features regresses the view's forward / left offset from the frame
                     (steps, Huber) and classifies the heading change (12 turns), on pairs whose
@@ -46,6 +50,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from view_retrieval import feature_maps  # noqa: E402 - a sibling probe
 
 TURNS = 12  # heading classes of the relative-pose head (30-degree turns)
+PIXELS = 64  # the cnn head's input side
 
 
 def cached_maps(scene, encoder, cache: Path, frames: np.ndarray | None = None):
@@ -108,13 +113,36 @@ def build_heads():
             h = self.pair(torch.cat([a, b, a * b, a - b], -1))
             return self.offset(h), self.heading(h)
 
-    return Descriptor, RelativePose
+    class PixelNet(nn.Module):
+        """A unit-length place descriptor of a (3, 64, 64) frame centred on its video's mean frame."""
+
+        def __init__(self, out: int = 256):
+            super().__init__()
+
+            def block(i, o):
+                return nn.Sequential(nn.Conv2d(i, o, 3, 2, 1), nn.BatchNorm2d(o), nn.ReLU())
+
+            self.body = nn.Sequential(block(3, 32), block(32, 64), block(64, 128), block(128, 128))  # 64 px -> 4 x 4
+            self.head = nn.Sequential(nn.Flatten(), nn.Linear(128 * 16, out))
+
+        def forward(self, frames, mean):
+            return F.normalize(self.head(self.body((frames.float() - mean) / 64.0)), dim=-1)
+
+    return Descriptor, RelativePose, PixelNet
+
+
+def small_frames(frames: np.ndarray):
+    """(N, 3, 64, 64) uint8 tensor of (N, H, W, 3) frames, area-resized."""
+    import cv2
+    import torch
+
+    return torch.from_numpy(np.stack([cv2.resize(f, (PIXELS, PIXELS), interpolation=cv2.INTER_AREA) for f in frames])).permute(0, 3, 1, 2).contiguous()
 
 
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("dataset")
-    ap.add_argument("--head", required=True, choices=("descriptor", "relative-pose"))
+    ap.add_argument("--head", required=True, choices=("descriptor", "cnn", "relative-pose"))
     ap.add_argument("--family", default="apartments")
     ap.add_argument("--split", default="unseen_room", help="scenes the random views are drawn in")
     ap.add_argument("--poses", type=int, default=100, help="random views per scene")
@@ -154,11 +182,14 @@ def main(argv: list[str] | None = None) -> int:
         labels = s.labels("dis")
         poses.append(dead_reckon(labels.actions, labels.static, 30.0))  # pseudo-odometry: no simulator pose
     print(f"{len(train)} training videos ({time.time() - t0:.0f} s)", file=sys.stderr, flush=True)
-    Descriptor, RelativePose = build_heads()
+    Descriptor, RelativePose, PixelNet = build_heads()
+    contrastive = args.head in ("descriptor", "cnn")
 
     # ------------------------------------------------------------------ training
-    if args.head == "descriptor":
-        model = Descriptor()
+    if contrastive:
+        if args.head == "cnn":  # the frames themselves, not the frozen encoder's maps
+            maps = [small_frames(s.frames()) for s in train]
+        model = Descriptor() if args.head == "descriptor" else PixelNet()
         means = [m.float().mean(0) for m in maps]
         positives = [near_pairs(p, 2.0, 1) for p in poses]
         for p in positives:
@@ -176,7 +207,7 @@ def main(argv: list[str] | None = None) -> int:
     for step in range(args.steps):
         for g in opt.param_groups:
             g["lr"] = 1e-3 * (0.05 + 0.95 * 0.5 * (1 + math.cos(math.pi * step / args.steps)))
-        if args.head == "descriptor":
+        if contrastive:
             vids = rng.choice(len(maps), size=min(8, len(maps)), replace=False)
             rows_a, rows_p, centre, video, ia, ip = [], [], [], [], [], []
             for v in vids:
@@ -236,13 +267,15 @@ def main(argv: list[str] | None = None) -> int:
             gm = cg.mean(0)
             cos = (F.normalize(og - gm, dim=1) @ F.normalize(cg - gm, dim=1).T).numpy()
             rank = {"centred-feature cosine": cos}
-            if args.head == "descriptor":
-                mean = ctx.mean(0)
-                dc = torch.cat([model(ctx[k: k + 256], mean.expand(len(ctx[k: k + 256]), -1, -1, -1))
-                                for k in range(0, len(ctx), 256)])
-                sim_d = (model(obs, mean.expand(len(obs), -1, -1, -1)) @ dc.T).numpy()
-                rank["learned descriptor"] = sim_d
-                rank["cosine / 0.05 + descriptor / 0.07"] = cos / 0.05 + sim_d / 0.07
+            if contrastive:
+                if args.head == "cnn":
+                    ctx, obs = small_frames(scene.frames()), small_frames(views)
+                mean = ctx.float().mean(0)
+                dc = torch.cat([model(ctx[k: k + 256], mean) for k in range(0, len(ctx), 256)])
+                sim_d = (model(obs, mean) @ dc.T).numpy()
+                name = "learned descriptor" if args.head == "descriptor" else "CNN trained on the videos"
+                rank[name] = sim_d
+                rank[f"cosine / 0.05 + {name} / 0.07"] = cos / 0.05 + sim_d / 0.07
                 for name, score in rank.items():
                     order = np.argsort(-score, 1)[:, :5]
                     found.setdefault(name, []).append(np.stack([right[rows, order[:, 0]], right[rows[:, None], order].any(1)], 1))
@@ -265,7 +298,7 @@ def main(argv: list[str] | None = None) -> int:
     print(f"{len(reach)} random views of {len(scenes)} {args.family} {args.split} scenes (seed {args.seed}); a context frame "
           f"within 1 m and 45 deg exists for {reach.sum()} ({100 * reach.mean():.1f} %). Head: {args.head}, "
           f"{args.steps} updates on {len(train)} training videos.\n")
-    if args.head == "descriptor":
+    if contrastive:
         print("| ranking | best frame right, of the reachable (%) | top-5 right, of the reachable (%) |")
         print("|---|---|---|")
         for name, rows_ in found.items():
