@@ -177,8 +177,8 @@ def main(argv: list[str] | None = None) -> int:
     encoder = build_goal_encoder("efficientnet_lite0")
     t0 = time.time()
     maps, poses = [], []
-    for s in train:
-        maps.append(cached_maps(s, encoder, cache))
+    for s in train:  # the cnn head reads the frames themselves, the others the frozen encoder's maps
+        maps.append(small_frames(s.frames()) if args.head == "cnn" else cached_maps(s, encoder, cache))
         labels = s.labels("dis")
         poses.append(dead_reckon(labels.actions, labels.static, 30.0))  # pseudo-odometry: no simulator pose
     print(f"{len(train)} training videos ({time.time() - t0:.0f} s)", file=sys.stderr, flush=True)
@@ -187,8 +187,6 @@ def main(argv: list[str] | None = None) -> int:
 
     # ------------------------------------------------------------------ training
     if contrastive:
-        if args.head == "cnn":  # the frames themselves, not the frozen encoder's maps
-            maps = [small_frames(s.frames()) for s in train]
         model = Descriptor() if args.head == "descriptor" else PixelNet()
         means = [m.float().mean(0) for m in maps]
         positives = [near_pairs(p, 2.0, 1) for p in poses]
