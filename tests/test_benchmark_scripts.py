@@ -299,6 +299,7 @@ def test_heading_cues_refuse_a_missing_place_model_in_one_line(tmp_path):
 @pytest.mark.parametrize("args, message", [(["nowhere", "--head", "descriptor"], "dataset folder not found"),
                                            (["{root}", "--head", "descriptor", "--steps", "0"], "--steps and --max-scenes must be >= 1"),
                                            (["{root}", "--head", "descriptor"], "need at least 2 apartments train scenes"),
+                                           (["{root}", "--head", "cnn", "--map-cache", "{root}/tiny-train-00/meta.json"], "--map-cache must be a folder"),
                                            (["{root}", "--head", "descriptor", "--family", "tiny", "--split", "test"],
                                             "no tiny scenes of split 'test'")])
 def test_learned_place_refuses_bad_arguments_in_one_line(tiny, args, message):

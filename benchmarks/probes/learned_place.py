@@ -153,6 +153,8 @@ def main(argv: list[str] | None = None) -> int:
     args = ap.parse_args(argv)
     if not Path(args.dataset).is_dir():
         ap.error(f"dataset folder not found: {args.dataset}")
+    if args.map_cache and Path(args.map_cache).exists() and not Path(args.map_cache).is_dir():
+        ap.error(f"--map-cache must be a folder, {args.map_cache} is a file")
     if args.poses < 1 or args.steps < 1 or (args.max_scenes is not None and args.max_scenes < 1):
         ap.error("--poses, --steps and --max-scenes must be >= 1")
     import torch
