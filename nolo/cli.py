@@ -373,6 +373,8 @@ def train_place(
     labels: str = typer.Option("dis", help="Label set that gives the pseudo-odometry."),
     split: str = typer.Option("train", help="Scenes of this split of every dataset."),
     image_size: int = typer.Option(128, help="Side (px) frames are resized to before the frozen encoder (32..512)."),
+    pixel_steps: int = typer.Option(800, help="Updates of the pixel descriptor, a small CNN on the frames (0: none)."),
+    pixel_size: int = typer.Option(64, help="Side (px) of the frames the pixel descriptor reads (32..256, a multiple of 16)."),
 ) -> None:
     """Train the place model of the hierarchical navigator (NOLO-H) on context videos and pseudo labels."""
     import dataclasses
@@ -387,9 +389,14 @@ def train_place(
         check_int("--batch-size", batch_size, 8)
         check_name("--labels", labels)
         check_int("--image-size", image_size, 32, 512)
+        check_int("--pixel-steps", pixel_steps, 0)
+        check_int("--pixel-size", pixel_size, 32, 256)
+        if pixel_size % 16:
+            raise ValueError(f"--pixel-size must be a multiple of 16, got {pixel_size}")
         check_output_file(out, "--out")
-        model = dataclasses.replace(PlaceModelConfig(), image_size=image_size)
-        cfg = PlaceTrainConfig(model=model, steps=steps, batch_size=batch_size, seed=seed, labels=labels, split=split)
+        model = dataclasses.replace(PlaceModelConfig(), image_size=image_size, pixel_size=pixel_size)
+        cfg = PlaceTrainConfig(model=model, steps=steps, batch_size=batch_size, seed=seed, labels=labels, split=split,
+                               pixel_steps=pixel_steps)
         train_place_model([str(d) for d in data], out, cfg)
     except (ValueError, DatasetError) as exc:
         _fail(str(exc))

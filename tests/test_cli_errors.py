@@ -372,6 +372,8 @@ def test_clear_errors_come_before_any_folder_or_file(test_dataset, tmp_path):
         (["label", test_dataset, "--backend", "nope"], "unknown labeling backend"),
         (["label", test_dataset, "--split", "nope"], "no scenes of split"),
         (["train-place", "--data", test_dataset, "--out", out / "p.safetensors", "--image-size", "8"], "--image-size must be in 32..512"),
+        (["train-place", "--data", test_dataset, "--out", out / "p.safetensors", "--pixel-size", "40"], "--pixel-size must be a multiple of 16"),
+        (["train-place", "--data", test_dataset, "--out", out / "p.safetensors", "--pixel-steps", "-1"], "--pixel-steps must be >= 0"),
     ]
     for args, match in cases:
         assert_one_line_error(args, match=match)

@@ -47,7 +47,7 @@ def place_model(two_room_data, other_house, tmp_path_factory):
 
     path = tmp_path_factory.mktemp("place") / "place.safetensors"
     cfg = PlaceTrainConfig(model=PlaceModelConfig(encoder="efficientnet_lite0", feature_dim=1280, image_size=64, hidden=128, embed_dim=128),
-                           labels="ground_truth", steps=400, batch_size=128, seed=0, threads=2)
+                           labels="ground_truth", steps=400, batch_size=128, seed=0, threads=2, pixel_steps=80, pixel_frames=16)
     summary = train_place_model([two_room_data, other_house], path, cfg, log=lambda *_: None, progress=False)
     return path, summary
 
@@ -67,6 +67,71 @@ def test_place_model_trains_and_loads(place_model, tmp_path):
         load_place_model(bad)
     with pytest.raises(ValueError, match="place model not found"):
         load_place_model(tmp_path / "missing.safetensors")
+
+
+def test_pixel_descriptor_tells_the_same_place_from_others(place_model, two_room_data):
+    """The CNN trained contrastively on the walk's pixels: a frame's nearest frames by odometry
+    are more alike to it than the frames far from it."""
+    import torch
+
+    from nolo.model.place_model import load_place_model, pixel_frames
+    from nolo.navigation.odometry import dead_reckon
+    from nolo.training.place import near_poses
+
+    path, summary = place_model
+    assert summary["metric/pixel_top1"] > 0.3  # of 32 frames in its batch; chance 1/32
+    model = load_place_model(path)
+    scene = Dataset(two_room_data).scenes()[0]
+    labels = scene.labels("ground_truth")
+    small = pixel_frames(scene.frames(), model.cfg.pixel_size)
+    d = model.describe(small, small.float().mean(0))
+    assert d.shape == (len(small), model.cfg.pixel_dim)
+    torch.testing.assert_close(d.norm(dim=1), torch.ones(len(d)))
+    poses = dead_reckon(labels.actions, labels.static, 30.0)
+    near = near_poses(poses, 1.0, 0, 30.0, max_gap=len(poses))
+    np.fill_diagonal(near, False)
+    far = ~near_poses(poses, 4.0, 3, 30.0, max_gap=len(poses))
+    sim = (d @ d.T).numpy()
+    assert sim[near].mean() > sim[far].mean() + 0.2, (sim[near].mean(), sim[far].mean())
+
+
+def test_view_match_by_pixels_needs_a_pixel_descriptor(place_model, two_room_data, tmp_path):
+    """A place model written before the pixel descriptor (no pixel_size in its config) loads
+    without one; the navigator refuses to match views by pixels with it, in one line."""
+    import json
+
+    from safetensors import safe_open
+    from safetensors.torch import load_file, save_file
+
+    from nolo.model.place_model import load_place_model
+    from nolo.navigation import HierarchicalNavigator
+
+    path = place_model[0]
+    with safe_open(str(path), framework="pt") as f:
+        meta = dict(f.metadata())
+    config = json.loads(meta["config"])
+    del config["pixel_size"], config["pixel_dim"]
+    meta["config"] = json.dumps(config)
+    old = tmp_path / "old.safetensors"
+    save_file({k: v for k, v in load_file(str(path)).items() if not k.startswith("pixels.")}, str(old), metadata=meta)
+    assert load_place_model(old).pixels is None
+    with pytest.raises(ValueError, match="needs a place model with a pixel descriptor"):
+        HierarchicalNavigator(old, view_match="pixels")
+    with pytest.raises(ValueError, match="view_match must be one of"):
+        HierarchicalNavigator(path, view_match="pixel")
+    # with one: the view's own frame is the best match
+    scene = Dataset(two_room_data).scenes()[0]
+    labels = scene.labels("ground_truth")
+    frames = scene.frames()
+    for mode in ("pixels", "pixels-place", "pixels-features"):
+        nav = HierarchicalNavigator(path, view_match=mode)
+        nav.reset(frames, scene.goal_image(scene.goals[0]), labels.actions, context_static=labels.static)
+        node = len(nav.map["graph"].frames) // 2
+        view = frames[nav.map["graph"].frames[node]]
+        nav.act(view)
+        match = nav._view_match(nav._centred_unit(nav.last_features[0]), nav._embed(nav.last_features)[0])
+        assert match.shape == (len(nav.map["graph"].frames),) and match.max() <= 1.0 + 1e-6
+        assert abs(int(np.argmax(match)) - node) <= 2, mode
 
 
 def test_goal_not_in_video_for_a_goal_of_another_scene(place_model, two_room_data, other_house):

@@ -95,7 +95,7 @@ def score_scene(scene, descriptors: dict, places: dict, foreign=None) -> dict[st
 
 
 def main(argv: list[str] | None = None) -> int:
-    from nolo.navigation.navigator import NavigatorConfig
+    from nolo.navigation.navigator import GOAL_MATCHES, NavigatorConfig
 
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("dataset")
@@ -108,7 +108,7 @@ def main(argv: list[str] | None = None) -> int:
                     help="a frame shows the goal when the goal view is at most this many steps away")
     ap.add_argument("--absent", type=float, default=NavigatorConfig.goal_absent,
                     help="'goal not in this video' below this best goal score")
-    ap.add_argument("--goal-match", nargs="*", default=["place"], choices=["place", "features", "blend"],
+    ap.add_argument("--goal-match", nargs="*", default=["place"], choices=list(GOAL_MATCHES),
                     help="how the navigator ranks nodes for the goal (NavigatorConfig.goal_match); one row each")
     ap.add_argument("--set", nargs="*", default=[], metavar="KEY=VALUE",
                     help="other NavigatorConfig fields for every place-model row (goal_advance=2 goal_colour=0.5)")

@@ -17,6 +17,8 @@ localises the same views.
     particles    the best particle alone, placed or not: the same score (the filter without the
                  navigator's tracking)
     near         the best particle's node within 1 m of the robot, any heading
+    view         share of steps whose view alone matches best (`view_match`, before the particles)
+                 a node whose frame was truly taken within 1 m and 45 deg of the robot
     metric       share of steps whose pose estimate lies within 1 m and 45 deg of the true pose
                  carried into the map's frame (as oracle_localisation.py does): right off the
                  walk too, where `localised` cannot be
@@ -122,7 +124,7 @@ def main(argv: list[str] | None = None) -> int:
     except ValueError as exc:
         ap.error(str(exc))
     sims: dict = {}
-    totals = {k: 0 for k in ("steps", "placed", "localised", "reachable", "particles", "near", "metric")}
+    totals = {k: 0 for k in ("steps", "placed", "localised", "reachable", "particles", "near", "view", "metric")}
     t0 = time.time()
     dump = open(args.dump, "w") if args.dump else None  # noqa: SIM115 - closed at the end
     for r in rows:
@@ -161,6 +163,8 @@ def main(argv: list[str] | None = None) -> int:
                                            margin=t["margin"], view_match=t["view_match"],
                                            mode=t["mode"])) + "\n")
             counts["reachable"] += reachable
+            k = int(np.argmax(nav.last_match))
+            counts["view"] += bool(dist[k] <= 1.0 and dhs[k] <= math.radians(45))
             counts["particles"] += right
             counts["near"] += near
             obs = sim.step(a)
@@ -174,9 +178,11 @@ def main(argv: list[str] | None = None) -> int:
         dump.close()
     n = max(totals["steps"], 1)
     print(f"{len(rows)} episodes of {args.results} replayed ({totals['steps']} steps), options {options or 'default'}\n")
-    print("| placed (%) | localised (%) | reachable (%) | best particle right (%) | best particle within 1 m (%) | metric (%) |")
-    print("|---|---|---|---|---|---|")
-    print(" | ".join(["", *(f"{100 * totals[k] / n:.1f}" for k in ("placed", "localised", "reachable", "particles", "near", "metric")), ""]).strip())
+    print("| placed (%) | localised (%) | reachable (%) | best particle right (%) | best particle within 1 m (%) | "
+          "view alone right (%) | metric (%) |")
+    print("|---|---|---|---|---|---|---|")
+    print(" | ".join(["", *(f"{100 * totals[k] / n:.1f}" for k in ("placed", "localised", "reachable", "particles", "near", "view",
+                                                                   "metric")), ""]).strip())
     return 0
 
 

@@ -3,6 +3,7 @@ views and of goal images, by frozen encoder features pooled in several ways and 
 
     .venv/bin/python benchmarks/probes/view_retrieval.py DATASET [--family apartments] [--split unseen_room]
         [--poses 100] [--image-size 128 224] [--pooling mean grid2 max gem3] [--max-scenes N] [--seed 0]
+        [--place-model runs/place.safetensors ...]
 
 For each scene of the split, `--poses` navigable poses are drawn (seeded) and rendered; each
 view is matched to the context frame with the most similar descriptor (EfficientNet-Lite0's
@@ -16,7 +17,9 @@ simulator's truth:
 The goal images of the split are matched the same way and scored as in goal_localisation.py
 (the matched frame in the goal's success region, the goal object in view). Poolings: ``mean``
 (the global average the navigator uses), ``grid2`` (a 2 x 2 grid of averages, the layout of
-the view), ``max`` and ``gem3`` (generalised mean, p = 3). What this separates: whether
+the view), ``max`` and ``gem3`` (generalised mean, p = 3). ``--place-model``: one more row per
+file, its pixel descriptor (nolo.model.place_model.PixelDescriptor, trained by `nolo
+train-place`; frames centred on the video's mean small frame, dot product). What this separates: whether
 NOLO-H's localisation is held back by the descriptor (pooling, resolution) or by the walk's
 coverage of the house.
 """
@@ -76,11 +79,15 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--pooling", nargs="+", default=list(POOLINGS), choices=POOLINGS)
     ap.add_argument("--max-scenes", type=int, default=None)
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--place-model", nargs="*", default=[], help="place model files whose pixel descriptors are scored too")
     args = ap.parse_args(argv)
     if not Path(args.dataset).is_dir():
         ap.error(f"dataset folder not found: {args.dataset}")
     if args.poses < 1 or min(args.image_size) < 32 or (args.max_scenes is not None and args.max_scenes < 1):
         ap.error("--poses and --max-scenes must be >= 1, --image-size >= 32")
+    for p in args.place_model:
+        if not Path(p).is_file():
+            ap.error(f"place model not found: {p}")
     import torch
 
     torch.set_num_threads(1)
@@ -93,6 +100,16 @@ def main(argv: list[str] | None = None) -> int:
     if not scenes:
         ap.error(f"no {args.family} scenes of split {args.split!r} in {args.dataset}")
     encoder = build_goal_encoder("efficientnet_lite0")
+    from nolo.model.place_model import load_place_model, pixel_frames
+
+    places = {}
+    for p in args.place_model:
+        try:
+            places[p] = load_place_model(p)
+        except ValueError as exc:
+            ap.error(str(exc))
+        if places[p].pixels is None:
+            ap.error(f"{p} has no pixel descriptor (train it again with `nolo train-place`)")
     rng = np.random.default_rng(args.seed)
     views, goals, reach, ceiling = {}, {}, [], []
     sim, t0 = None, time.time()
@@ -124,6 +141,16 @@ def main(argv: list[str] | None = None) -> int:
                                                             dist[rows, order[:, 0]]], 1))
                 best = (centred_unit(pool(gl, kind), mean) @ c.T).numpy().argmax(1)
                 goals.setdefault(name, []).append(np.stack([in_region[best, cols], visible[best, cols]], 1))
+        for path, model in places.items():
+            name = f"pixel descriptor of {Path(path).name} @ {model.cfg.pixel_size} px"
+            small = pixel_frames(frames, model.cfg.pixel_size)
+            mean = small.float().mean(0)
+            c = model.describe(small, mean)
+            order = np.argsort(-(model.describe(pixel_frames(rendered, model.cfg.pixel_size), mean) @ c.T).numpy(), 1)[:, :5]
+            views.setdefault(name, []).append(np.stack([right[rows, order[:, 0]], right[rows[:, None], order].any(1),
+                                                        dist[rows, order[:, 0]]], 1))
+            best = (model.describe(pixel_frames(images, model.cfg.pixel_size), mean) @ c.T).numpy().argmax(1)
+            goals.setdefault(name, []).append(np.stack([in_region[best, cols], visible[best, cols]], 1))
         print(f"[{i + 1}/{len(scenes)}] {scene.scene_id} ({time.time() - t0:.0f} s)", file=sys.stderr, flush=True)
     sim.close()
     reach, ceiling = np.concatenate(reach), np.concatenate(ceiling)

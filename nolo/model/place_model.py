@@ -17,6 +17,13 @@ the robot in a context video.
 
 Embeddings of a video are computed once (`embed`), so scoring a view against every frame is
 one small MLP over (N, 4 * embed_dim) pairs.
+
+Beside the head over frozen features, a small CNN reads the frames' pixels themselves
+(`PixelDescriptor`, `pixel_size` px, no pretrained weights) and gives each view a unit-length
+place descriptor; views of the same place have a high dot product. It is trained
+contrastively on the same pseudo-odometry (nolo.training.place) and places a random view at
+the right context frame more often than the frozen features do (57.3 against 47.5 % of the
+reachable unseen-room views, docs/results.md).
 """
 
 from __future__ import annotations
@@ -54,12 +61,19 @@ class PlaceModelConfig:
     """Dropout in both MLPs while training."""
     turn_degrees: float = 30.0
     """The turn of one TurnLeft / TurnRight of the videos it was trained on (odometry)."""
+    pixel_size: int = 64
+    """Side, pixels, of the frames the pixel descriptor reads (a multiple of 16; 0: no pixel
+    descriptor, as in place models written before it existed)."""
+    pixel_dim: int = 256
+    """Size of the pixel descriptor."""
 
     def __post_init__(self) -> None:
         if self.max_steps < 2:
             raise ValueError(f"max_steps must be >= 2, got {self.max_steps}")
-        if min(self.embed_dim, self.hidden, self.feature_dim) < 1:
-            raise ValueError("embed_dim, hidden and feature_dim must be positive")
+        if min(self.embed_dim, self.hidden, self.feature_dim, self.pixel_dim) < 1:
+            raise ValueError("embed_dim, hidden, feature_dim and pixel_dim must be positive")
+        if self.pixel_size < 0 or self.pixel_size % 16 or 0 < self.pixel_size < 32:
+            raise ValueError(f"pixel_size must be 0 or a multiple of 16 of at least 32, got {self.pixel_size}")
 
 
 @dataclass
@@ -81,6 +95,38 @@ class PairOutput:
         return self.step_probs()[..., : k + 1].sum(-1)
 
 
+def pixel_frames(frames, size: int) -> Tensor:
+    """(N, H, W, 3) uint8 RGB frames -> (N, 3, size, size) uint8, area-resized: what the pixel descriptor reads."""
+    import cv2
+    import numpy as np
+
+    frames = np.asarray(frames)
+    if frames.ndim == 3:
+        frames = frames[None]
+    small = np.stack([cv2.resize(np.ascontiguousarray(f), (size, size), interpolation=cv2.INTER_AREA) for f in frames])
+    return torch.from_numpy(small).permute(0, 3, 1, 2).contiguous()
+
+
+class PixelDescriptor(nn.Module):
+    """A unit-length place descriptor of a frame's pixels, centred on its video's mean frame:
+    four stride-2 3x3 convolutions with batch norm (32, 64, 128, 128 channels; 64 px -> 4 x 4),
+    flattened, one linear layer. Small enough to run on every view: about 1 ms on one core."""
+
+    def __init__(self, cfg: PlaceModelConfig):
+        super().__init__()
+
+        def block(i: int, o: int) -> nn.Sequential:
+            return nn.Sequential(nn.Conv2d(i, o, 3, 2, 1), nn.BatchNorm2d(o), nn.ReLU())
+
+        self.body = nn.Sequential(block(3, 32), block(32, 64), block(64, 128), block(128, 128))
+        side = cfg.pixel_size // 16
+        self.head = nn.Sequential(nn.Flatten(), nn.Linear(128 * side * side, cfg.pixel_dim))
+
+    def forward(self, frames: Tensor, mean: Tensor) -> Tensor:
+        """(N, 3, S, S) uint8 frames and their video's (3, S, S) mean frame -> (N, pixel_dim) unit vectors."""
+        return nn.functional.normalize(self.head(self.body((frames.float() - mean) / 64.0)), dim=-1)
+
+
 class PlaceModel(nn.Module):
     def __init__(self, cfg: PlaceModelConfig):
         super().__init__()
@@ -99,6 +145,15 @@ class PlaceModel(nn.Module):
         self.action_head = nn.Linear(cfg.hidden, 3)
         # the mean feature of the training videos: centres views when there is no video to centre on
         self.register_buffer("global_mean", torch.zeros(cfg.feature_dim))
+        self.pixels = PixelDescriptor(cfg) if cfg.pixel_size else None
+
+    @torch.no_grad()
+    def describe(self, small: Tensor, mean: Tensor, batch: int = 256) -> Tensor:
+        """Pixel descriptors (N, pixel_dim) of `pixel_frames` output, centred on ``mean``
+        (their video's mean small frame, float), in batches; eval mode."""
+        if self.pixels is None:
+            raise ValueError("this place model has no pixel descriptor (pixel_size 0): train it again with `nolo train-place`")
+        return torch.cat([self.pixels(small[k: k + batch], mean) for k in range(0, len(small), batch)])
 
     def embed(self, features: Tensor, mean: Tensor) -> Tensor:
         """(..., feature_dim) frozen features, centred on ``mean`` (their video's mean feature)."""
@@ -156,7 +211,9 @@ def load_place_model(path: str | os.PathLike) -> PlaceModel:
     if meta.get("format") != FORMAT:
         raise ValueError(f"{path} is not a nolo place model (format {meta.get('format')!r}, expected {FORMAT!r})")
     try:
-        cfg = PlaceModelConfig(**json.loads(meta["config"]))
+        fields = json.loads(meta["config"])
+        fields.setdefault("pixel_size", 0)  # written before the pixel descriptor: none
+        cfg = PlaceModelConfig(**fields)
     except (KeyError, TypeError, ValueError) as exc:
         raise ValueError(f"place model {path}: bad config metadata ({exc})") from None
     model = PlaceModel(cfg)

@@ -63,6 +63,8 @@ from nolo.navigation.localisation import LocaliserConfig, ParticleLocaliser
 from nolo.navigation.obstacles import ObstacleMemory
 from nolo.navigation.odometry import wrap
 
+VIEW_MATCHES = ("place", "features", "blend", "pixels", "pixels-place", "pixels-features")
+GOAL_MATCHES = ("place", "features", "blend", "pixels", "pixels-features")
 CACHE_SIZE = 4
 ENCODER_BATCH = 8
 """act_together encodes at most this many views at once: up to 8 the encoder's features are
@@ -86,7 +88,8 @@ class NavigatorConfig:
     goal_match: str = "features"
     """How nodes are ranked for the goal: "place" (the place model's P(goal view within
     `goal_steps`)), "features" (cosine of the frozen features centred on the video's mean,
-    the topological baseline's match) or "blend" (their product). "Goal not in this video"
+    the topological baseline's match), "blend" (their product), "pixels" (the pixel
+    descriptor's similarity, as `view_match`) or "pixels-features" (that times "features"). "Goal not in this video"
     is the place model's call in all three. "features" finds the goal's success region for
     39.8 % of the unseen-room goals against 28.5 % for "place" (docs/results.md)."""
     goal_advance: int = 2
@@ -116,7 +119,13 @@ class NavigatorConfig:
     """How a view is matched to the nodes for localisation, as `goal_match`: "place" (P(at most
     `localiser.match_steps` steps apart)), "features" (exp of the centred-feature cosine gap
     to the best node over `goal_temperature`) or "blend" (their product; localised at the
-    right node on 32.2 % of closed-loop steps against 21.3 % for "place")."""
+    right node on 32.2 % of closed-loop steps against 21.3 % for "place"); or by the place
+    model's pixel descriptor (`PixelDescriptor`): "pixels" (exp of the descriptor-similarity
+    gap to the best node over `pixel_temperature`), "pixels-place" (that times "place", the
+    candidates chosen by the descriptor) or "pixels-features" (that times "features")."""
+    pixel_temperature: float = 0.05
+    """Descriptor-similarity gap to the best node that divides a node's pixel match by e
+    ("pixels", "pixels-place")."""
     view_candidates: int = 64
     """The place model scores a view only against the K nodes most like it by centred-feature
     cosine; the others match 0 ("place", "blend"; 0: every node). Against every node (671 in
@@ -352,9 +361,12 @@ class HierarchicalNavigator:
             else:
                 raise ValueError(f"unknown navigator option {k!r}")
             setattr(target, field_name, _option_value(k, getattr(target, field_name), v))
-        for name in ("goal_match", "view_match"):
-            if getattr(cfg, name) not in ("place", "features", "blend"):
-                raise ValueError(f"{name} must be place, features or blend, got {getattr(cfg, name)!r}")
+        if cfg.goal_match not in GOAL_MATCHES:
+            raise ValueError(f"goal_match must be one of {', '.join(GOAL_MATCHES)}, got {cfg.goal_match!r}")
+        if cfg.view_match not in VIEW_MATCHES:
+            raise ValueError(f"view_match must be one of {', '.join(VIEW_MATCHES)}, got {cfg.view_match!r}")
+        if cfg.pixel_temperature <= 0:
+            raise ValueError(f"pixel_temperature must be > 0, got {cfg.pixel_temperature}")
         if cfg.stall_window < 2 or cfg.escape_steps < 0 or cfg.goal_temperature <= 0 or cfg.arrive_steps < 0:
             raise ValueError(f"need stall_window >= 2, escape_steps >= 0, goal_temperature > 0 and arrive_steps >= 0, "
                              f"got {cfg.stall_window}, {cfg.escape_steps}, {cfg.goal_temperature}, {cfg.arrive_steps}")
@@ -371,6 +383,11 @@ class HierarchicalNavigator:
             torch.set_num_threads(int(num_threads))
         self.model = load_place_model(place_model)
         self.mcfg = self.model.cfg
+        self.uses_pixels = cfg.view_match.startswith("pixels") or cfg.goal_match.startswith("pixels")
+        if self.uses_pixels and self.model.pixels is None:
+            which = "view_match" if cfg.view_match.startswith("pixels") else "goal_match"
+            raise ValueError(f"{which}={getattr(cfg, which)} needs a place model with a pixel descriptor; "
+                             f"{place_model} has none (train it again with `nolo train-place`)")
         self.encoder = build_goal_encoder(self.mcfg.encoder, self.mcfg.encoder_weights)
         self.turn = math.radians(self.mcfg.turn_degrees)
         if feature_cache is not None:
@@ -477,6 +494,12 @@ class HierarchicalNavigator:
             m["colour"] = colour_histograms(frames[walk.frames])
         if self.cfg.view_align > 0:
             m["small"] = np.stack([_small_grey(frames[i]) for i in walk.frames])
+        if self.uses_pixels:
+            from nolo.model.place_model import pixel_frames
+
+            small = pixel_frames(frames[walk.frames], self.mcfg.pixel_size)
+            m["pixel_mean"] = small.float().mean(0)
+            m["pixel"] = self.model.describe(small, m["pixel_mean"])
         self.map = m
         self._maps[key] = m
         while len(self._maps) > CACHE_SIZE:
@@ -554,12 +577,23 @@ class HierarchicalNavigator:
         place = self.model.pair(self.map["emb"], e_goal).within(self.cfg.goal_steps).numpy()
         self.goal_embedding = e_goal
         score = place
-        if self.cfg.goal_match in ("features", "blend"):
+        mode = self.cfg.goal_match
+        if mode != "place":
             bonus = None
             if self.cfg.goal_colour > 0 and "colour" in self.map:
                 bonus = self.cfg.goal_colour * colour_match(self.map["colour"], colour_histograms(self.goal_rgb[None])[0])
-            near_best = self._feature_match(self.goal_unit, bonus=bonus)
-            score = near_best if self.cfg.goal_match == "features" else place * near_best
+            if mode.startswith("pixels"):
+                from nolo.model.place_model import pixel_frames
+
+                view = pixel_frames(self.goal_rgb, self.mcfg.pixel_size)
+                sim = (self.map["pixel"] @ self.model.describe(view, self.map["pixel_mean"])[0]).numpy()
+                if bonus is not None:  # the colour term in units of the feature cosine's temperature
+                    sim = sim + bonus * self.cfg.pixel_temperature / self.cfg.goal_temperature
+                pixel = np.exp((sim - sim.max()) / self.cfg.pixel_temperature)
+                score = pixel if mode == "pixels" else pixel * self._feature_match(self.goal_unit, bonus=bonus)
+            else:
+                near_best = self._feature_match(self.goal_unit, bonus=bonus)
+                score = near_best if mode == "features" else place * near_best
         if self.cfg.goal_advance > 0:
             score = advance_scores(score, self.map["forward"], self.cfg.goal_advance)
         order = np.argsort(-score)
@@ -784,6 +818,7 @@ class HierarchicalNavigator:
             self.localiser.observe(match)
             self._track(*self.localiser.estimate())
             self.match_max = float(match.max())
+            self.last_match = match  # per node, this step's view match (probes read it)
         to_goal = self.model.pair(e_obs, self.goal_embedding)
         self.local_action = None if self.local is None else int(self.local.act(frame))
         goal_cos = float(unit @ self.goal_unit)
@@ -813,6 +848,7 @@ class HierarchicalNavigator:
             cos = cos + bonus
         return np.exp((cos - cos.max()) / self.cfg.goal_temperature)
 
+    @torch.no_grad()
     def _view_match(self, unit: torch.Tensor, e_obs: torch.Tensor) -> np.ndarray:
         """Per node: how well the view (its `_centred_unit` feature and embedding) matches it
         (`view_match`), for the particles."""
@@ -821,6 +857,22 @@ class HierarchicalNavigator:
         if mode == "features":
             return self._feature_match(unit, cos)
         k, emb = self.cfg.view_candidates, self.map["emb"]
+        if self.uses_pixels:
+            from nolo.model.place_model import pixel_frames
+
+            view = pixel_frames(self.last_frame, self.mcfg.pixel_size)
+            sim = (self.map["pixel"] @ self.model.describe(view, self.map["pixel_mean"])[0]).numpy()
+            pixel = np.exp((sim - sim.max()) / self.cfg.pixel_temperature)
+            if mode == "pixels":
+                match = pixel
+            elif mode == "pixels-features":
+                match = pixel * self._feature_match(unit, cos)
+            else:  # "pixels-place": the place model scores the nodes the descriptor finds most alike
+                match = np.zeros(len(sim), dtype=np.float64)
+                cand = np.argpartition(-sim, k - 1)[:k] if 0 < k < len(sim) else np.arange(len(sim))
+                match[cand] = pixel[cand] * self.model.pair(e_obs, emb[torch.from_numpy(cand)]).within(
+                    self.cfg.localiser.match_steps).numpy()
+            return self._align_check(match) if self.cfg.view_align > 0 else match
         within = self.cfg.localiser.match_steps
         if 0 < k < len(cos):
             cand = np.argpartition(-cos, k - 1)[:k]

@@ -23,6 +23,15 @@ summed with weight 1 (logged under these names):
     loss/same    binary cross-entropy of same_place
     loss/action  cross-entropy of the first action, on pairs 1 .. max_steps - 1 steps apart
 
+The pixel descriptor (`PixelDescriptor`, when `model.pixel_size` > 0) is trained after the
+pair head, for `pixel_steps` updates, contrastively on the same odometry (InfoNCE, both ways):
+a batch holds `pixel_frames` anchor frames of each of `pixel_videos` videos, each with a
+positive (a frame of its video whose pose lies within `pixel_positive` steps and one turn);
+every other frame of the batch is a negative, so most negatives show the same house, except
+frames within twice that distance and two turns of the anchor, which count neither way:
+
+    loss/pixel_nce   -log softmax_j(z_a . z_p_j / tau)[own positive], averaged over both directions
+
 Features come from the dataset's feature cache (the one `nolo train` uses), so a dataset's
 videos are encoded once for every run. Training on the cached features takes minutes on 2 cores.
 """
@@ -32,7 +41,7 @@ from __future__ import annotations
 import math
 import os
 import time
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
@@ -71,6 +80,18 @@ class PlaceTrainConfig:
     later pose, so the odometry of frames far apart in time is less sure."""
     mix: tuple[float, float, float, float] = (0.4, 0.25, 0.25, 0.1)
     """Shares of near, revisit, any and foreign pairs."""
+    pixel_steps: int = 800
+    """Updates of the pixel descriptor (after the pair head's `steps`)."""
+    pixel_videos: int = 8
+    """Videos per pixel-descriptor batch ..."""
+    pixel_frames: int = 32
+    """... and anchor frames (each with its positive) per video."""
+    pixel_lr: float = 1e-3
+    """AdamW learning rate of the pixel descriptor (cosine decay to 5 %)."""
+    pixel_temperature: float = 0.07
+    """InfoNCE temperature tau."""
+    pixel_positive: float = 2.0
+    """A positive is within this many steps (and one turn) of its anchor by odometry."""
     seed: int = 0
     """Seeds the model's initialisation and the pair draws."""
     threads: int | None = None
@@ -81,6 +102,9 @@ class PlaceTrainConfig:
             self.model = PlaceModelConfig(**self.model)
         if self.steps < 1 or self.batch_size < 8:
             raise ValueError(f"steps must be >= 1 and batch_size >= 8, got {self.steps} and {self.batch_size}")
+        if self.pixel_steps < 0 or self.pixel_videos < 1 or self.pixel_frames < 2 or self.pixel_temperature <= 0:
+            raise ValueError(f"need pixel_steps >= 0, pixel_videos >= 1, pixel_frames >= 2 and pixel_temperature > 0, "
+                             f"got {self.pixel_steps}, {self.pixel_videos}, {self.pixel_frames}, {self.pixel_temperature}")
         if self.window < 1:
             raise ValueError(f"window must be >= 1, got {self.window}")
         if len(self.mix) != 4 or min(self.mix) < 0 or not math.isclose(sum(self.mix), 1.0, abs_tol=1e-6):
@@ -98,6 +122,7 @@ class VideoOdometry:
     poses: np.ndarray  # (N, 3)
     revisits: list[np.ndarray]  # per frame: frames within revisit_radius steps
     house: str  # family and topology: videos of one house (other layouts) are never 'foreign'
+    small: Tensor | None = None  # (N, 3, S, S) uint8 frames for the pixel descriptor
 
 
 def scene_features(scene, cfg: PlaceModelConfig, cache_root: str | os.PathLike, encoder=None, log=print) -> Tensor:
@@ -135,7 +160,12 @@ def load_videos(datasets: list[str | os.PathLike], cfg: PlaceTrainConfig, log=pr
             revisits = [np.asarray([j for j in r if abs(j - i) <= cfg.max_gap], dtype=np.int64)
                         for i, r in enumerate(tree.query_ball_point(poses[:, :2], cfg.revisit_radius))]
             house = f"{scene.family}-{scene.meta.get('topology', scene.scene_id)}"
-            videos.append(VideoOdometry(scene.scene_id, feats, feats.mean(0), poses, revisits, house))
+            small = None
+            if cfg.model.pixel_size and cfg.pixel_steps:
+                from nolo.model.place_model import pixel_frames
+
+                small = pixel_frames(scene.frames(), cfg.model.pixel_size)
+            videos.append(VideoOdometry(scene.scene_id, feats, feats.mean(0), poses, revisits, house, small))
     if not videos:
         raise ValueError(f"no {cfg.split} videos to train a place model in {', '.join(map(str, datasets))}")
     return videos
@@ -217,6 +247,98 @@ def place_losses(model: PlaceModel, batch: dict[str, Tensor]) -> dict[str, Tenso
     return losses
 
 
+def near_poses(poses: np.ndarray, radius: float, turns: int, turn_degrees: float, max_gap: int) -> np.ndarray:
+    """(N, N) bool: odometry poses within ``radius`` steps and ``turns`` turns of each other, at most ``max_gap`` frames apart."""
+    from nolo.navigation.odometry import wrap
+
+    d = np.hypot(poses[:, None, 0] - poses[None, :, 0], poses[:, None, 1] - poses[None, :, 1])
+    dh = np.abs(wrap(poses[:, None, 2] - poses[None, :, 2]))
+    gap = np.abs(np.arange(len(poses))[:, None] - np.arange(len(poses))[None])
+    return (d <= radius) & (dh <= turns * math.radians(turn_degrees) + 1e-6) & (gap <= max_gap)
+
+
+class FrameSampler:
+    """Batches of (anchor, positive) frames for the pixel descriptor's InfoNCE, with the mask of
+    pairs too near to be negatives; its only state is a numpy Generator."""
+
+    def __init__(self, videos: list[VideoOdometry], cfg: PlaceTrainConfig, seed: int):
+        self.cfg, self.rng = cfg, np.random.default_rng(seed)
+        self.videos = [v for v in videos if v.small is not None]
+        deg = cfg.model.turn_degrees
+        self.positive, self.ignored, self.anchors = [], [], []
+        for v in self.videos:
+            pos = near_poses(v.poses, cfg.pixel_positive, 1, deg, cfg.max_gap)
+            np.fill_diagonal(pos, False)
+            self.positive.append(pos)
+            self.ignored.append(near_poses(v.poses, 2 * cfg.pixel_positive, 2, deg, cfg.max_gap))
+            self.anchors.append(np.flatnonzero(pos.any(1)))
+        keep = [k for k, a in enumerate(self.anchors) if len(a)]
+        if not keep:
+            raise ValueError("no training video has two frames within pixel_positive steps of each other")
+        self.videos, self.positive, self.ignored, self.anchors = ([x[k] for k in keep] for x in
+                                                                  (self.videos, self.positive, self.ignored, self.anchors))
+        self.means = [v.small.float().mean(0) for v in self.videos]
+
+    def sample(self) -> dict[str, Tensor]:
+        cfg, rng = self.cfg, self.rng
+        vids = rng.choice(len(self.videos), size=min(cfg.pixel_videos, len(self.videos)), replace=False)
+        anchor, positive, mean, rows = [], [], [], []
+        for v in vids:
+            a = rng.choice(self.anchors[v], size=min(cfg.pixel_frames, len(self.anchors[v])), replace=False)
+            p = np.array([rng.choice(np.flatnonzero(self.positive[v][i])) for i in a])
+            anchor.append(self.videos[v].small[a])
+            positive.append(self.videos[v].small[p])
+            mean.append(self.means[v][None].expand(len(a), -1, -1, -1))
+            rows.append((v, a, p))
+        n = sum(len(a) for _, a, _ in rows)
+        skip = np.zeros((n, n), dtype=bool)  # near the anchor but not its positive: not a negative
+        start = 0
+        for v, a, p in rows:
+            skip[start: start + len(a), start: start + len(a)] = self.ignored[v][np.ix_(a, p)]
+            start += len(a)
+        np.fill_diagonal(skip, False)
+        return {"anchor": torch.cat(anchor), "positive": torch.cat(positive), "mean": torch.cat(mean),
+                "skip": torch.from_numpy(skip)}
+
+
+def pixel_losses(model: PlaceModel, batch: dict[str, Tensor], temperature: float) -> dict[str, Tensor]:
+    """InfoNCE of the pixel descriptor: each anchor's own positive against every other frame of the batch."""
+    za = model.pixels(batch["anchor"], batch["mean"])
+    zp = model.pixels(batch["positive"], batch["mean"])
+    logits = (za @ zp.T / temperature).masked_fill(batch["skip"], -1e4)
+    target = torch.arange(len(za))
+    loss = 0.5 * (F.cross_entropy(logits, target) + F.cross_entropy(logits.T, target))
+    with torch.no_grad():
+        top1 = (logits.argmax(1) == target).float().mean()
+    return {"loss/pixel_nce": loss, "metric/pixel_top1": top1}
+
+
+def train_pixel_descriptor(model: PlaceModel, videos: list[VideoOdometry], cfg: PlaceTrainConfig, progress: bool) -> dict[str, float]:
+    """`pixel_steps` InfoNCE updates of ``model.pixels``; the pair head is left as it is."""
+    from tqdm import tqdm
+
+    sampler = FrameSampler(videos, cfg, cfg.seed + 1)
+    opt = torch.optim.AdamW(model.pixels.parameters(), lr=cfg.pixel_lr, weight_decay=cfg.weight_decay)
+    sched = torch.optim.lr_scheduler.LambdaLR(
+        opt, lambda s: 0.05 + 0.95 * 0.5 * (1 + math.cos(math.pi * min(s, cfg.pixel_steps) / cfg.pixel_steps)))
+    model.pixels.train()
+    running: dict[str, float] = {}
+    bar = tqdm(range(cfg.pixel_steps), desc="train-place pixels", disable=not progress, mininterval=2.0)
+    for step in bar:
+        losses = pixel_losses(model, sampler.sample(), cfg.pixel_temperature)
+        opt.zero_grad(set_to_none=True)
+        losses["loss/pixel_nce"].backward()
+        opt.step()
+        sched.step()
+        for k, v in losses.items():
+            v = float(v.detach())
+            running[k] = 0.98 * running.get(k, v) + 0.02 * v
+        if step % 20 == 0:
+            bar.set_postfix(nce=f"{running['loss/pixel_nce']:.3f}", top1=f"{running['metric/pixel_top1']:.3f}")
+    model.pixels.eval()
+    return running
+
+
 def train_place_model(datasets: list[str | os.PathLike], out: str | os.PathLike, cfg: PlaceTrainConfig | None = None,
                       log=print, progress: bool = True) -> dict:
     """Train on the `cfg.split` scenes of every dataset; write the model to ``out`` (safetensors,
@@ -236,10 +358,11 @@ def train_place_model(datasets: list[str | os.PathLike], out: str | os.PathLike,
     t0 = time.time()
     videos = load_videos(datasets, cfg, log=log)
     log(f"place model: {len(videos)} videos, {sum(len(v.poses) for v in videos)} frames ({time.time() - t0:.0f} s to load)")
-    model = PlaceModel(cfg.model)
+    model = PlaceModel(cfg.model if cfg.pixel_steps else replace(cfg.model, pixel_size=0))  # untrained: not written
     with torch.no_grad():
         model.global_mean.copy_(torch.stack([v.mean for v in videos]).mean(0))
-    opt = torch.optim.AdamW(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
+    head = [p for name, p in model.named_parameters() if not name.startswith("pixels.")]
+    opt = torch.optim.AdamW(head, lr=cfg.lr, weight_decay=cfg.weight_decay)
     sched = torch.optim.lr_scheduler.LambdaLR(opt, lambda s: 0.1 + 0.9 * 0.5 * (1 + math.cos(math.pi * min(s, cfg.steps) / cfg.steps)))
     sampler = PairSampler(videos, cfg, cfg.seed)
     model.train()
@@ -262,6 +385,8 @@ def train_place_model(datasets: list[str | os.PathLike], out: str | os.PathLike,
             bar.set_postfix(steps=f"{running['loss/steps']:.3f}", within1=f"{running['metric/steps_within1']:.3f}",
                             act=f"{running['metric/action_acc']:.3f}")
     model.eval()
+    if model.pixels is not None and cfg.pixel_steps:
+        running.update(train_pixel_descriptor(model, videos, cfg, progress))
     summary = {k: round(v, 4) for k, v in running.items()}
     extra = {"train": asdict(cfg), "datasets": [str(d) for d in datasets], "videos": len(videos),
              "seconds": round(time.time() - t0, 1), "final": summary}
