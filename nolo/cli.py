@@ -373,7 +373,7 @@ def train_place(
     labels: str = typer.Option("dis", help="Label set that gives the pseudo-odometry."),
     split: str = typer.Option("train", help="Scenes of this split of every dataset."),
     image_size: int = typer.Option(128, help="Side (px) frames are resized to before the frozen encoder (32..512)."),
-    pixel_steps: int = typer.Option(800, help="Updates of the pixel descriptor, a small CNN on the frames (0: none)."),
+    pixel_steps: int = typer.Option(0, help="Updates of the pixel descriptor, a small CNN on the frames (0: none; 800: ~10 min more), for view_match=pixels."),
     pixel_size: int = typer.Option(64, help="Side (px) of the frames the pixel descriptor reads (32..256, a multiple of 16)."),
 ) -> None:
     """Train the place model of the hierarchical navigator (NOLO-H) on context videos and pseudo labels."""

@@ -154,10 +154,26 @@ def test_localisation_replay_refuses_a_missing_or_pathless_results_file(tiny, ti
 
 @pytest.mark.parametrize("args, message", [(["nowhere"], "dataset folder not found"),
                                            (["{root}", "--poses", "0"], "--poses and --max-scenes must be >= 1"),
-                                           (["{root}", "--family", "nothing"], "no nothing scenes of split")])
-def test_view_retrieval_refuses_bad_arguments_in_one_line(tiny, args, message):
+                                           (["{root}", "--family", "nothing"], "no nothing scenes of split"),
+                                           (["{root}", "--place-model", "{root}/none.safetensors"], "place model not found"),
+                                           (["{root}", "--place-model", "{place}"], "has no pixel descriptor")])
+def test_view_retrieval_refuses_bad_arguments_in_one_line(tiny, tiny_place_model, tmp_path, args, message):
+    from safetensors.torch import load_file, save_file
+
     root, _ = tiny
-    out = run_script("view_retrieval.py", *[a.format(root=root) for a in args])
+    # the tiny place model without its pixel descriptor, as written before there was one
+    import json
+
+    from safetensors import safe_open
+
+    with safe_open(str(tiny_place_model), framework="pt") as f:
+        meta = dict(f.metadata())
+    config = json.loads(meta["config"])
+    config["pixel_size"] = 0
+    meta["config"] = json.dumps(config)
+    place = tmp_path / "no_pixels.safetensors"
+    save_file({k: v for k, v in load_file(str(tiny_place_model)).items() if not k.startswith("pixels.")}, str(place), metadata=meta)
+    out = run_script("view_retrieval.py", *[a.format(root=root, place=place) for a in args])
     assert_one_line_error(out, message)
 
 

@@ -72,13 +72,10 @@ def cached_maps(scene, encoder, cache: Path, frames: np.ndarray | None = None):
 
 
 def near_pairs(poses: np.ndarray, radius: float, turns: int, max_gap: int = 200) -> np.ndarray:
-    """(N, N) bool: dead-reckoned poses within ``radius`` steps and ``turns`` turns, at most ``max_gap`` frames apart."""
-    from nolo.navigation.odometry import wrap
+    """(N, N) bool: dead-reckoned poses within ``radius`` steps and ``turns`` 30-degree turns, at most ``max_gap`` frames apart."""
+    from nolo.training.place import near_poses
 
-    d = np.hypot(poses[:, None, 0] - poses[None, :, 0], poses[:, None, 1] - poses[None, :, 1])
-    dh = np.abs(wrap(poses[:, None, 2] - poses[None, :, 2]))
-    gap = np.abs(np.arange(len(poses))[:, None] - np.arange(len(poses))[None])
-    return (d <= radius) & (dh <= turns * math.radians(30) + 1e-6) & (gap <= max_gap)
+    return near_poses(poses, radius, turns, 30.0, max_gap)
 
 
 def build_heads():

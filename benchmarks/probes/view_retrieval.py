@@ -96,10 +96,6 @@ def main(argv: list[str] | None = None) -> int:
     from nolo.simulator.backends import get_backend, make_simulator
     from nolo.simulator.protocol import Pose
 
-    scenes = Dataset(args.dataset).scenes(family=args.family, split=args.split)[: args.max_scenes]
-    if not scenes:
-        ap.error(f"no {args.family} scenes of split {args.split!r} in {args.dataset}")
-    encoder = build_goal_encoder("efficientnet_lite0")
     from nolo.model.place_model import load_place_model, pixel_frames
 
     places = {}
@@ -109,7 +105,11 @@ def main(argv: list[str] | None = None) -> int:
         except ValueError as exc:
             ap.error(str(exc))
         if places[p].pixels is None:
-            ap.error(f"{p} has no pixel descriptor (train it again with `nolo train-place`)")
+            ap.error(f"{p} has no pixel descriptor (train it with `nolo train-place --pixel-steps 800`)")
+    scenes = Dataset(args.dataset).scenes(family=args.family, split=args.split)[: args.max_scenes]
+    if not scenes:
+        ap.error(f"no {args.family} scenes of split {args.split!r} in {args.dataset}")
+    encoder = build_goal_encoder("efficientnet_lite0")
     rng = np.random.default_rng(args.seed)
     views, goals, reach, ceiling = {}, {}, [], []
     sim, t0 = None, time.time()

@@ -22,8 +22,9 @@ Beside the head over frozen features, a small CNN reads the frames' pixels thems
 (`PixelDescriptor`, `pixel_size` px, no pretrained weights) and gives each view a unit-length
 place descriptor; views of the same place have a high dot product. It is trained
 contrastively on the same pseudo-odometry (nolo.training.place) and places a random view at
-the right context frame more often than the frozen features do (57.3 against 47.5 % of the
-reachable unseen-room views, docs/results.md).
+the right context frame more often than the frozen features do (55.3 against 45.4 % of the
+reachable unseen-room views), though NOLO-H reaches no more goals with it (docs/results.md);
+`nolo train-place --pixel-steps 800` trains it.
 """
 
 from __future__ import annotations
@@ -63,7 +64,7 @@ class PlaceModelConfig:
     """The turn of one TurnLeft / TurnRight of the videos it was trained on (odometry)."""
     pixel_size: int = 64
     """Side, pixels, of the frames the pixel descriptor reads (a multiple of 16; 0: no pixel
-    descriptor, as in place models written before it existed)."""
+    descriptor, as in place models written before it existed, or trained with `pixel_steps` 0)."""
     pixel_dim: int = 256
     """Size of the pixel descriptor."""
 
@@ -152,7 +153,7 @@ class PlaceModel(nn.Module):
         """Pixel descriptors (N, pixel_dim) of `pixel_frames` output, centred on ``mean``
         (their video's mean small frame, float), in batches; eval mode."""
         if self.pixels is None:
-            raise ValueError("this place model has no pixel descriptor (pixel_size 0): train it again with `nolo train-place`")
+            raise ValueError("this place model has no pixel descriptor (pixel_size 0): train it with `nolo train-place --pixel-steps 800`")
         return torch.cat([self.pixels(small[k: k + batch], mean) for k in range(0, len(small), batch)])
 
     def embed(self, features: Tensor, mean: Tensor) -> Tensor:

@@ -122,7 +122,11 @@ class NavigatorConfig:
     right node on 32.2 % of closed-loop steps against 21.3 % for "place"); or by the place
     model's pixel descriptor (`PixelDescriptor`): "pixels" (exp of the descriptor-similarity
     gap to the best node over `pixel_temperature`), "pixels-place" (that times "place", the
-    candidates chosen by the descriptor) or "pixels-features" (that times "features")."""
+    candidates chosen by the descriptor) or "pixels-features" (that times "features"); these need
+    a place model trained with `--pixel-steps`. "pixels" at `pixel_temperature` 0.02 matches the
+    right node alone on 35.3 % of replayed closed-loop steps against 29.7 % for "blend", and
+    places the robot right on 34.2 against 31.2 %, yet reaches 44 of 90 apartments goals against
+    48 (2 seeds; docs/results.md)."""
     pixel_temperature: float = 0.05
     """Descriptor-similarity gap to the best node that divides a node's pixel match by e
     ("pixels", "pixels-place")."""
@@ -387,7 +391,7 @@ class HierarchicalNavigator:
         if self.uses_pixels and self.model.pixels is None:
             which = "view_match" if cfg.view_match.startswith("pixels") else "goal_match"
             raise ValueError(f"{which}={getattr(cfg, which)} needs a place model with a pixel descriptor; "
-                             f"{place_model} has none (train it again with `nolo train-place`)")
+                             f"{place_model} has none (train it with `nolo train-place --pixel-steps 800`)")
         self.encoder = build_goal_encoder(self.mcfg.encoder, self.mcfg.encoder_weights)
         self.turn = math.radians(self.mcfg.turn_degrees)
         if feature_cache is not None:

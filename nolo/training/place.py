@@ -23,8 +23,8 @@ summed with weight 1 (logged under these names):
     loss/same    binary cross-entropy of same_place
     loss/action  cross-entropy of the first action, on pairs 1 .. max_steps - 1 steps apart
 
-The pixel descriptor (`PixelDescriptor`, when `model.pixel_size` > 0) is trained after the
-pair head, for `pixel_steps` updates, contrastively on the same odometry (InfoNCE, both ways):
+The pixel descriptor (`PixelDescriptor`; `pixel_steps` > 0, off by default) is trained after
+the pair head, for `pixel_steps` updates, contrastively on the same odometry (InfoNCE, both ways):
 a batch holds `pixel_frames` anchor frames of each of `pixel_videos` videos, each with a
 positive (a frame of its video whose pose lies within `pixel_positive` steps and one turn);
 every other frame of the batch is a negative, so most negatives show the same house, except
@@ -80,8 +80,10 @@ class PlaceTrainConfig:
     later pose, so the odometry of frames far apart in time is less sure."""
     mix: tuple[float, float, float, float] = (0.4, 0.25, 0.25, 0.1)
     """Shares of near, revisit, any and foreign pairs."""
-    pixel_steps: int = 800
-    """Updates of the pixel descriptor (after the pair head's `steps`)."""
+    pixel_steps: int = 0
+    """Updates of the pixel descriptor after the pair head's `steps` (0: none). At 800 (about
+    10 min on 2 cores) it places single views better than the frozen features, and NOLO-H's
+    closed-loop SR with it is level (docs/results.md), so it is off by default."""
     pixel_videos: int = 8
     """Videos per pixel-descriptor batch ..."""
     pixel_frames: int = 32
