@@ -93,10 +93,9 @@ def main(argv: list[str] | None = None) -> int:
     torch.set_num_threads(1)
     from nolo.data.dataset import Dataset
     from nolo.model.encoders import build_goal_encoder
+    from nolo.model.place_model import load_place_model, pixel_frames
     from nolo.simulator.backends import get_backend, make_simulator
     from nolo.simulator.protocol import Pose
-
-    from nolo.model.place_model import load_place_model, pixel_frames
 
     places = {}
     for p in args.place_model:
