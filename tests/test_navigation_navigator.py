@@ -132,6 +132,13 @@ def test_view_match_by_pixels_needs_a_pixel_descriptor(place_model, two_room_dat
         match = nav._view_match(nav._centred_unit(nav.last_features[0]), nav._embed(nav.last_features)[0])
         assert match.shape == (len(nav.map["graph"].frames),) and match.max() <= 1.0 + 1e-6
         assert abs(int(np.argmax(match)) - node) <= 2, mode
+    # goal nodes ranked by pixels leave the view match as it is
+    by_pixels, default = HierarchicalNavigator(path, goal_match="pixels"), HierarchicalNavigator(path)
+    for n in (by_pixels, default):
+        n.reset(frames, scene.goal_image(scene.goals[0]), labels.actions, context_static=labels.static)
+        n.act(view)
+    assert by_pixels.goal_in_video == default.goal_in_video and np.isfinite(by_pixels.goal_scores).all()
+    np.testing.assert_allclose(by_pixels.last_match, default.last_match)
 
 
 def test_goal_not_in_video_for_a_goal_of_another_scene(place_model, two_room_data, other_house):

@@ -20,7 +20,8 @@ navigable views of the evaluation scenes (seeded, rendered), as view_retrieval.p
                     descriptor and by their sum (cosine / 0.05 + similarity / 0.07), and the top 5.
     cnn             the same contrastive training, but of a small CNN on the frames' pixels
                     (64 px, centred on the video's mean frame; four stride-2 3x3 convolutions with
-                    batch norm, 32-128 channels, a 256-d unit vector): no pretrained encoder.
+                    batch norm, 32-128 channels, a 256-d unit vector: the place model's PixelDescriptor): no
+                    pretrained encoder.
                     Printed as for the descriptor.
     relative-pose   where the view stands relative to a context frame: a pair MLP over both
                     pooled features regresses the view's forward / left offset from the frame
@@ -110,30 +111,14 @@ def build_heads():
             h = self.pair(torch.cat([a, b, a * b, a - b], -1))
             return self.offset(h), self.heading(h)
 
-    class PixelNet(nn.Module):
-        """A unit-length place descriptor of a (3, 64, 64) frame centred on its video's mean frame."""
-
-        def __init__(self, out: int = 256):
-            super().__init__()
-
-            def block(i, o):
-                return nn.Sequential(nn.Conv2d(i, o, 3, 2, 1), nn.BatchNorm2d(o), nn.ReLU())
-
-            self.body = nn.Sequential(block(3, 32), block(32, 64), block(64, 128), block(128, 128))  # 64 px -> 4 x 4
-            self.head = nn.Sequential(nn.Flatten(), nn.Linear(128 * 16, out))
-
-        def forward(self, frames, mean):
-            return F.normalize(self.head(self.body((frames.float() - mean) / 64.0)), dim=-1)
-
-    return Descriptor, RelativePose, PixelNet
+    return Descriptor, RelativePose
 
 
 def small_frames(frames: np.ndarray):
-    """(N, 3, 64, 64) uint8 tensor of (N, H, W, 3) frames, area-resized."""
-    import cv2
-    import torch
+    """(N, 3, 64, 64) uint8 tensor of (N, H, W, 3) frames, as the place model's pixel descriptor reads them."""
+    from nolo.model.place_model import pixel_frames
 
-    return torch.from_numpy(np.stack([cv2.resize(f, (PIXELS, PIXELS), interpolation=cv2.INTER_AREA) for f in frames])).permute(0, 3, 1, 2).contiguous()
+    return pixel_frames(frames, PIXELS)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -181,12 +166,17 @@ def main(argv: list[str] | None = None) -> int:
         labels = s.labels("dis")
         poses.append(dead_reckon(labels.actions, labels.static, 30.0))  # pseudo-odometry: no simulator pose
     print(f"{len(train)} training videos ({time.time() - t0:.0f} s)", file=sys.stderr, flush=True)
-    Descriptor, RelativePose, PixelNet = build_heads()
+    Descriptor, RelativePose = build_heads()
     contrastive = args.head in ("descriptor", "cnn")
 
     # ------------------------------------------------------------------ training
     if contrastive:
-        model = Descriptor() if args.head == "descriptor" else PixelNet()
+        if args.head == "descriptor":
+            model = Descriptor()
+        else:  # the place model's own pixel descriptor, as `nolo train-place --pixel-steps` trains it
+            from nolo.model.place_model import PixelDescriptor, PlaceModelConfig
+
+            model = PixelDescriptor(PlaceModelConfig(pixel_size=PIXELS))
         means = [m.float().mean(0) for m in maps]
         positives = [near_pairs(p, 2.0, 1) for p in poses]
         for p in positives:

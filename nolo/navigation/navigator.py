@@ -90,7 +90,7 @@ class NavigatorConfig:
     `goal_steps`)), "features" (cosine of the frozen features centred on the video's mean,
     the topological baseline's match), "blend" (their product), "pixels" (the pixel
     descriptor's similarity, as `view_match`) or "pixels-features" (that times "features"). "Goal not in this video"
-    is the place model's call in all three. "features" finds the goal's success region for
+    is the place model's call in every mode. "features" finds the goal's success region for
     39.8 % of the unseen-room goals against 28.5 % for "place" (docs/results.md)."""
     goal_advance: int = 2
     """Walk the goal ranking this many nodes forward along the context walk: every node's score
@@ -129,7 +129,7 @@ class NavigatorConfig:
     48 (2 seeds; docs/results.md)."""
     pixel_temperature: float = 0.05
     """Descriptor-similarity gap to the best node that divides a node's pixel match by e
-    ("pixels", "pixels-place")."""
+    (the "pixels..." modes of `view_match` and `goal_match`)."""
     view_candidates: int = 64
     """The place model scores a view only against the K nodes most like it by centred-feature
     cosine; the others match 0 ("place", "blend"; 0: every node). Against every node (671 in
@@ -587,10 +587,7 @@ class HierarchicalNavigator:
             if self.cfg.goal_colour > 0 and "colour" in self.map:
                 bonus = self.cfg.goal_colour * colour_match(self.map["colour"], colour_histograms(self.goal_rgb[None])[0])
             if mode.startswith("pixels"):
-                from nolo.model.place_model import pixel_frames
-
-                view = pixel_frames(self.goal_rgb, self.mcfg.pixel_size)
-                sim = (self.map["pixel"] @ self.model.describe(view, self.map["pixel_mean"])[0]).numpy()
+                sim = self._pixel_similarity(self.goal_rgb)
                 if bonus is not None:  # the colour term in units of the feature cosine's temperature
                     sim = sim + bonus * self.cfg.pixel_temperature / self.cfg.goal_temperature
                 pixel = np.exp((sim - sim.max()) / self.cfg.pixel_temperature)
@@ -852,6 +849,13 @@ class HierarchicalNavigator:
             cos = cos + bonus
         return np.exp((cos - cos.max()) / self.cfg.goal_temperature)
 
+    def _pixel_similarity(self, image: np.ndarray) -> np.ndarray:
+        """Per node: the dot product of the place model's pixel descriptors of ``image`` and of the node's frame."""
+        from nolo.model.place_model import pixel_frames
+
+        d = self.model.describe(pixel_frames(image, self.mcfg.pixel_size), self.map["pixel_mean"])[0]
+        return (self.map["pixel"] @ d).numpy()
+
     @torch.no_grad()
     def _view_match(self, unit: torch.Tensor, e_obs: torch.Tensor) -> np.ndarray:
         """Per node: how well the view (its `_centred_unit` feature and embedding) matches it
@@ -861,11 +865,8 @@ class HierarchicalNavigator:
         if mode == "features":
             return self._feature_match(unit, cos)
         k, emb = self.cfg.view_candidates, self.map["emb"]
-        if self.uses_pixels:
-            from nolo.model.place_model import pixel_frames
-
-            view = pixel_frames(self.last_frame, self.mcfg.pixel_size)
-            sim = (self.map["pixel"] @ self.model.describe(view, self.map["pixel_mean"])[0]).numpy()
+        if mode.startswith("pixels"):
+            sim = self._pixel_similarity(self.last_frame)
             pixel = np.exp((sim - sim.max()) / self.cfg.pixel_temperature)
             if mode == "pixels":
                 match = pixel
