@@ -820,3 +820,52 @@ def test_yaw_maps_at_once_equal_one_at_a_time():
             rx, ry = hypothesis_map("yaw", p, gx, gy, w, h)
             np.testing.assert_array_equal(mx[k], rx)
             np.testing.assert_array_equal(my[k], ry)
+
+
+def test_the_second_stage_learns_a_video_s_own_pattern_and_relabels_its_close_calls():
+    # A collector's walk: forward runs, a blocked move (no motion), then turns of one sign. The
+    # confident pairs teach the per-video classifier that a pair after a block, before a left turn,
+    # is a left turn; the close call there (forward by a hair) becomes that turn and stays marked
+    # unsure. Close calls inside forward runs stay forward, a label the patterns set against the
+    # residuals is left alone, and a video that slides, or whose turns carry momentum, is not touched.
+    import nolo.labeling.rule as rule
+
+    F, L, R = (int(Action.MOVE_FORWARD), int(Action.TURN_LEFT), int(Action.TURN_RIGHT))
+    rows, static, true = [], [], []
+    sure = {F: [0.2, 1.0, 1.0], L: [1.0, 0.2, 1.0], R: [1.0, 1.0, 0.2]}
+    close = [0.50, 0.52, 1.0]  # forward by a hair over a left turn
+    for block in range(30):
+        turn = L if block % 2 == 0 else R
+        for _ in range(6):
+            rows.append(sure[F]), static.append(False), true.append(F)
+        rows.append([np.nan] * 3), static.append(True), true.append(F)
+        first = close if block in (4, 10, 16) else sure[turn]
+        rows += [first, sure[turn]]
+        static += [False, False]
+        true += [turn, turn]
+    rows[2] = close  # inside a forward run: a true forward move
+    errors, static = np.array(rows), np.array(static)
+    tau = 0.1
+
+    def run(slide_share=0.0, patterned=None, momentum=None):
+        actions, confidence, _ = rule.decide(errors, static)
+        if patterned is not None:
+            actions[patterned] = R  # as if a pattern had relabelled it
+        before = confidence.copy()
+        out = rule.self_train(actions, confidence, errors, static, tau, np.zeros(len(static)), np.ones(len(static)),
+                              {"slide_share": slide_share, "momentum_residue": momentum})
+        return actions, confidence, before, out
+
+    actions, confidence, before, out = run()
+    fixed = [block * 9 + 7 for block in (4, 10, 16)]
+    assert (before[fixed] < rule.SELF_UNSURE).all() and before[2] < rule.SELF_UNSURE
+    assert (actions[fixed] == L).all() and actions[2] == F
+    assert (confidence == before).all()  # the close calls stay marked unsure
+    assert out["self_training_relabelled"] == 3 and out["self_training_candidates"] == 4
+    assert out["self_training_pairs"] == int((before >= rule.SELF_SURE).sum() - static.sum())
+    actions, _, _, out = run(patterned=fixed[0])
+    assert actions[fixed[0]] == R and out["self_training_relabelled"] == 2
+    actions, _, _, out = run(slide_share=rule.SLIDE_VIDEO_SHARE)
+    assert out["self_training_relabelled"] == 0 and (actions[fixed] == F).all()
+    actions, _, _, out = run(momentum=0.1)  # turns that carry momentum: its close calls are residues
+    assert out["self_training_relabelled"] == 0 and (actions[fixed] == F).all()

@@ -115,6 +115,24 @@ SLIDE_VIDEO_SHARE = 0.15
 # that does not slide.
 TURN_SHARE_SURE = 0.5
 FORWARD_SHARE_MAX = 0.3
+# The second stage, learned per video from its own labels (self-training, `self_train`): a logistic
+# regression fitted on the video's confident moving pairs (confidence >= SELF_SURE, their labels as
+# the targets) relabels the close calls of the decision (confidence < SELF_UNSURE, labelled by the
+# smallest residual: labels the patterns set keep their own evidence) where it gives another action
+# a probability of at least SELF_PROB. Its features are the pair's residuals over the best one in
+# units of the temperature, clipped at SELF_MARGIN_CLIP (a confident pair's margins are 10-20x an
+# unsure one's: unclipped, the model extrapolates a small forward margin to "forward"), how well
+# the best hypothesis explains the pair against the video's median, the repeated-pixel share, the
+# best zoom, the labels and confidences of the SELF_CONTEXT pairs on either side, and the distance
+# to the no-motion pairs before and after. Only in a video that does not slide and whose turns do
+# not carry momentum (calib["momentum_residue"]): there the close calls are mostly slides, turns
+# taken while gliding and the residues after turn runs, which the confident pairs do not show.
+SELF_SURE = 0.8
+SELF_UNSURE = 0.6
+SELF_PROB = 0.8
+SELF_MARGIN_CLIP = 2.0
+SELF_CONTEXT = 2
+SELF_MIN_CLASS = 5  # confident pairs of every action needed to fit it
 # A blocked forward move leaves the frame unchanged; trying forward again stays blocked, so the
 # moving pair after it is a turn. A video follows that pattern (a collector's walk, a robot that
 # turns when it bumps) when at least BLOCK_TURN_SHARE of the confident moving pairs right after
@@ -157,6 +175,7 @@ class PairDetails:
     errors: np.ndarray  # (N-1, 3) residual of forward / left / right; nan where not scored
     static: np.ndarray  # (N-1,) bool
     calibration: dict[str, Any] = field(default_factory=dict)
+    features: dict[str, np.ndarray] = field(default_factory=dict)  # more per-pair quantities (repeated share, best zoom)
 
 
 class DenseScorer:
@@ -915,10 +934,14 @@ def _label_pairs(frames: list[np.ndarray], scorer, static_frames: list[np.ndarra
                                                                 calib)
         calib["turned_by_share"] = turns_by_share(scorer, states, actions, confidence, errors, tau, turn_flows,
                                                   best_zoom, calib)
+        calib.update(self_train(actions, confidence, errors, static, tau, repeated, best_zoom, calib))
     calib["temperature"] = round(tau, 4)
     calib["exposure_jitter"] = round(jitter, 4)
     calib["exposure_matched"] = bool(getattr(scorer, "exposure", False))
-    return actions, confidence, PairDetails(errors=errors, static=static, calibration=calib)
+    features = {"best_zoom": best_zoom}
+    if turns is not None:
+        features["repeated"] = repeated
+    return actions, confidence, PairDetails(errors=errors, static=static, calibration=calib, features=features)
 
 
 HYPOTHESIS_ACTIONS = np.array([Action.MOVE_FORWARD, Action.TURN_LEFT, Action.TURN_RIGHT], dtype=np.int64)
@@ -1062,6 +1085,79 @@ def turns_by_share(scorer, states: list, actions: np.ndarray, confidence: np.nda
             actions[t], confidence[t] = HYPOTHESIS_ACTIONS[1 + k], min(float(p[1 + k]), TURN_SHARE_SURE)
             done += 1
     return done
+
+
+def self_training_features(actions: np.ndarray, confidence: np.ndarray, errors: np.ndarray, static: np.ndarray,
+                           tau: float, repeated: np.ndarray, best_zoom: np.ndarray) -> np.ndarray:
+    """(N-1, F) per-pair features of the second stage (see SELF_SURE): nothing but what the rule
+    computed, no ground truth."""
+    n = len(actions)
+    e = np.where(np.isfinite(errors), errors, np.inf)
+    best = e.min(axis=1)
+    ok = np.isfinite(best)
+    margins = np.full((n, 3), SELF_MARGIN_CLIP)
+    if ok.any():
+        margins[ok] = np.clip((e[ok] - best[ok, None]) / max(tau, 1e-9), 0.0, SELF_MARGIN_CLIP)
+    moving = ok & ~static
+    median = float(np.median(best[moving])) if moving.any() else 1.0
+    level = np.zeros(n)
+    level[ok] = np.log(best[ok] / max(median, 1e-9) + 1e-3)
+    labels = np.where(static, 3, actions)  # 0-2 the actions, 3 a no-motion pair
+    cols = [margins, level[:, None], np.asarray(repeated, float)[:, None], np.asarray(best_zoom, float)[:, None] - 1.0]
+    for off in [o for o in range(-SELF_CONTEXT, SELF_CONTEXT + 1) if o]:
+        idx = np.arange(n) + off
+        inside = (idx >= 0) & (idx < n)
+        onehot = np.zeros((n, 5))
+        onehot[inside, labels[idx[inside]]] = 1.0
+        onehot[~inside, 4] = 1.0  # before the first or after the last pair
+        sure = np.zeros((n, 1))
+        sure[inside, 0] = confidence[idx[inside]]
+        cols += [onehot, onehot[:, :4] * sure]
+    since, until = np.full(n, 5.0), np.full(n, 5.0)
+    last = -10
+    for t in range(n):
+        last = t if static[t] else last
+        since[t] = min(5, t - last)
+    nxt = n + 10
+    for t in range(n - 1, -1, -1):
+        nxt = t if static[t] else nxt
+        until[t] = min(5, nxt - t)
+    cols += [since[:, None] / 5.0, until[:, None] / 5.0]
+    return np.hstack(cols)
+
+
+def self_train(actions: np.ndarray, confidence: np.ndarray, errors: np.ndarray, static: np.ndarray, tau: float,
+               repeated: np.ndarray, best_zoom: np.ndarray, calib: dict[str, Any]) -> dict[str, Any]:
+    """The second stage (see SELF_SURE), in a video that neither slides nor carries momentum: fit a
+    logistic regression on this video's confident moving pairs and relabel, in place, the decision's close calls it puts elsewhere with
+    probability >= SELF_PROB. A relabelled pair keeps its confidence (still a close call).
+    Returns what it did: `self_training_pairs` (pairs fitted on, 0: not run), `self_training_candidates`
+    and `self_training_relabelled`."""
+    out = {"self_training_pairs": 0, "self_training_candidates": 0, "self_training_relabelled": 0}
+    if (calib.get("slide_share") or 0.0) >= SLIDE_VIDEO_SHARE or calib.get("momentum_residue"):
+        return out
+    e = np.where(np.isfinite(errors), errors, np.inf)
+    scored = np.isfinite(e).any(axis=1) & ~static
+    best = np.where(scored, e.argmin(axis=1), -1)
+    train = scored & (confidence >= SELF_SURE)
+    cand = scored & (confidence < SELF_UNSURE) & (HYPOTHESIS_ACTIONS[np.maximum(best, 0)] == actions)
+    counts = np.bincount(actions[train], minlength=3)
+    if not cand.any() or (counts < SELF_MIN_CLASS).any():
+        return out
+    from sklearn.linear_model import LogisticRegression
+    from sklearn.preprocessing import StandardScaler
+
+    x = self_training_features(actions, confidence, errors, static, tau, repeated, best_zoom)
+    scaler = StandardScaler().fit(x[train])
+    model = LogisticRegression(max_iter=1000).fit(scaler.transform(x[train]), actions[train])
+    prob = model.predict_proba(scaler.transform(x[cand]))
+    pick = model.classes_[prob.argmax(axis=1)]
+    idx = np.flatnonzero(cand)
+    change = (prob.max(axis=1) >= SELF_PROB) & (pick != actions[idx])
+    actions[idx[change]] = pick[change]
+    out.update(self_training_pairs=int(train.sum()), self_training_candidates=int(cand.sum()),
+               self_training_relabelled=int(change.sum()))
+    return out
 
 
 def forward_share(scorer, state, turn_flow: tuple, zoom: float) -> float:
