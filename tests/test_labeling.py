@@ -869,3 +869,24 @@ def test_the_second_stage_learns_a_video_s_own_pattern_and_relabels_its_close_ca
     assert out["self_training_relabelled"] == 0 and (actions[fixed] == F).all()
     actions, _, _, out = run(momentum=0.1)  # turns that carry momentum: its close calls are residues
     assert out["self_training_relabelled"] == 0 and (actions[fixed] == F).all()
+
+
+def test_the_label_file_records_what_the_second_stage_did(monkeypatch):
+    # Every calibrated video records the stage's counts. This clean walk has no close call, so the
+    # stage is made to look at every pair under 0.99; switched off (no probability reaches the
+    # bound) the labels differ from its labels in exactly the pairs it says it relabelled, and
+    # a relabelled pair keeps its confidence.
+    import nolo.labeling.rule as rule
+
+    frames, actions = synthetic_walk(120, size=96, seed=4)[:2]
+    cal = label_video(frames, "dis").info["calibration"]
+    assert cal["self_training_candidates"] == 0 and cal["self_training_relabelled"] == 0
+    monkeypatch.setattr(rule, "SELF_UNSURE", 0.99)
+    labels = label_video(frames, "dis")
+    cal = labels.info["calibration"]
+    assert cal["self_training_pairs"] > 50 and cal["self_training_candidates"] > 0
+    monkeypatch.setattr(rule, "SELF_PROB", 2.0)
+    off = label_video(frames, "dis")
+    assert off.info["calibration"]["self_training_relabelled"] == 0
+    assert int((off.actions != labels.actions).sum()) == cal["self_training_relabelled"]
+    np.testing.assert_array_equal(off.confidence, labels.confidence)

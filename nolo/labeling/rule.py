@@ -120,7 +120,7 @@ FORWARD_SHARE_MAX = 0.3
 # the targets) relabels the close calls of the decision (confidence < SELF_UNSURE, labelled by the
 # smallest residual: labels the patterns set keep their own evidence) where it gives another action
 # a probability of at least SELF_PROB. Its features are the pair's residuals over the best one in
-# units of the temperature, clipped at SELF_MARGIN_CLIP (a confident pair's margins are 10-20x an
+# units of the temperature, clipped at SELF_MARGIN_CLIP (a confident pair's margins are 14-23x an
 # unsure one's: unclipped, the model extrapolates a small forward margin to "forward"), how well
 # the best hypothesis explains the pair against the video's median, the repeated-pixel share, the
 # best zoom, the labels and confidences of the SELF_CONTEXT pairs on either side, and the distance
