@@ -375,6 +375,7 @@ def train_place(
     image_size: int = typer.Option(128, help="Side (px) frames are resized to before the frozen encoder (32..512)."),
     pixel_steps: int = typer.Option(0, help="Updates of the pixel descriptor, a small CNN on the frames (0: none; 800: ~10 min more), for view_match=pixels."),
     pixel_size: int = typer.Option(64, help="Side (px) of the frames the pixel descriptor reads (32..256, a multiple of 16)."),
+    free_steps: int = typer.Option(1500, help="Updates of the free-space head, learned from the videos' refused moves (0: none), for free_space=true."),
 ) -> None:
     """Train the place model of the hierarchical navigator (NOLO-H) on context videos and pseudo labels."""
     import dataclasses
@@ -390,13 +391,14 @@ def train_place(
         check_name("--labels", labels)
         check_int("--image-size", image_size, 32, 512)
         check_int("--pixel-steps", pixel_steps, 0)
+        check_int("--free-steps", free_steps, 0)
         check_int("--pixel-size", pixel_size, 32, 256)
         if pixel_size % 16:
             raise ValueError(f"--pixel-size must be a multiple of 16, got {pixel_size}")
         check_output_file(out, "--out")
         model = dataclasses.replace(PlaceModelConfig(), image_size=image_size, pixel_size=pixel_size)
         cfg = PlaceTrainConfig(model=model, steps=steps, batch_size=batch_size, seed=seed, labels=labels, split=split,
-                               pixel_steps=pixel_steps)
+                               pixel_steps=pixel_steps, free_steps=free_steps)
         train_place_model([str(d) for d in data], out, cfg)
     except (ValueError, DatasetError) as exc:
         _fail(str(exc))

@@ -346,3 +346,25 @@ def test_learned_place_trains_and_scores_both_heads(two_small_houses, tmp_path, 
     assert out.returncode == 0, out.stderr
     assert table in out.stdout and "6 random views of 2 apartments train scenes" in out.stdout
     assert len(list((tmp_path / "maps").glob("*.safetensors"))) == 2  # the feature maps are kept, one file a video
+
+
+@pytest.mark.parametrize("args, message", [(["{model}", "nowhere"], "dataset folder not found"),
+                                           (["{model}", "{root}", "--max-scenes", "0"], "--max-scenes must be >= 1"),
+                                           (["{model}", "{root}", "--split", "nothing"], "no scenes of split 'nothing'"),
+                                           (["{nohead}", "{root}"], "has no free-space head")])
+def test_free_space_probe_refuses_bad_arguments_in_one_line(tiny, tiny_place_model, tmp_path, args, message):
+    from nolo.model.place_model import PlaceModel, PlaceModelConfig, save_place_model
+
+    root, _ = tiny
+    nohead = tmp_path / "nohead.safetensors"
+    save_place_model(PlaceModel(PlaceModelConfig(encoder="random", feature_dim=256, image_size=32, embed_dim=16, hidden=16,
+                                                 free_space=False)), nohead)
+    out = run_script("free_space.py", *[a.format(root=root, model=tiny_place_model, nohead=nohead) for a in args])
+    assert_one_line_error(out, message)
+
+
+def test_free_space_probe_prints_its_table(tiny, tiny_place_model):
+    root, _ = tiny
+    out = run_script("free_space.py", tiny_place_model, root, "--split", "train")
+    assert out.returncode == 0, out.stderr
+    assert "| truth \\ predicted | refused | 1-2 | 3-5 | 6+ |" in out.stdout and "ROC AUC refused" in out.stdout

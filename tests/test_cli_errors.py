@@ -374,6 +374,7 @@ def test_clear_errors_come_before_any_folder_or_file(test_dataset, tmp_path):
         (["train-place", "--data", test_dataset, "--out", out / "p.safetensors", "--image-size", "8"], "--image-size must be in 32..512"),
         (["train-place", "--data", test_dataset, "--out", out / "p.safetensors", "--pixel-size", "40"], "--pixel-size must be a multiple of 16"),
         (["train-place", "--data", test_dataset, "--out", out / "p.safetensors", "--pixel-steps", "-1"], "--pixel-steps must be >= 0"),
+        (["train-place", "--data", test_dataset, "--out", out / "p.safetensors", "--free-steps", "-1"], "--free-steps must be >= 0"),
     ]
     for args, match in cases:
         assert_one_line_error(args, match=match)

@@ -47,7 +47,8 @@ def place_model(two_room_data, other_house, tmp_path_factory):
 
     path = tmp_path_factory.mktemp("place") / "place.safetensors"
     cfg = PlaceTrainConfig(model=PlaceModelConfig(encoder="efficientnet_lite0", feature_dim=1280, image_size=64, hidden=128, embed_dim=128),
-                           labels="ground_truth", steps=400, batch_size=128, seed=0, threads=2, pixel_steps=80, pixel_frames=16)
+                           labels="ground_truth", steps=400, batch_size=128, seed=0, threads=2, pixel_steps=80, pixel_frames=16,
+                           free_steps=300)
     summary = train_place_model([two_room_data, other_house], path, cfg, log=lambda *_: None, progress=False)
     return path, summary
 
@@ -139,6 +140,82 @@ def test_view_match_by_pixels_needs_a_pixel_descriptor(place_model, two_room_dat
         n.act(view)
     assert by_pixels.goal_in_video == default.goal_in_video and np.isfinite(by_pixels.goal_scores).all()
     np.testing.assert_allclose(by_pixels.last_match, default.last_match)
+
+
+def test_free_space_head_tells_a_wall_ahead_from_room_ahead(place_model, two_room_data):
+    """The free-space head, trained on where the walk's own forward moves were refused: the
+    frames right before a refused move look less open to it than frames with room ahead."""
+    import torch
+
+    from nolo.model.place_model import load_place_model
+    from nolo.training.place import free_steps_ahead
+
+    model = load_place_model(place_model[0])
+    assert model.free_net is not None and place_model[1]["metric/free_space_acc"] > 0.5
+    scene = Dataset(two_room_data).scenes()[0]
+    labels = scene.labels("ground_truth")
+    free = free_steps_ahead(labels.actions, labels.static)
+    from nolo.model.encoders import build_goal_encoder, encode_frames, resize_frames
+
+    enc = build_goal_encoder(model.cfg.encoder, model.cfg.encoder_weights)
+    f = encode_frames(enc, resize_frames(scene.frames(), model.cfg.image_size))
+    with torch.no_grad():
+        p = model.free_logits(f, f.mean(0)).softmax(-1).numpy()
+    wall, room_ahead = free == 0, free >= 3
+    assert wall.sum() >= 5 and room_ahead.sum() >= 5
+    assert p[wall, 0].mean() > p[room_ahead, 0].mean() + 0.2
+    assert p[room_ahead, 2:].sum(1).mean() > p[wall, 2:].sum(1).mean() + 0.2
+
+
+def test_free_steps_ahead_counts_the_moves_to_the_next_refused_one():
+    from nolo.training.place import free_steps_ahead
+
+    F, L, R = 0, 1, 2
+    actions = np.array([F, F, F, F, L, L, F, F, F, R])
+    static = np.array([0, 0, 0, 1, 0, 0, 0, 0, 0, 0], bool)
+    # frames 0-3 walk into the wall (refused at pair 3); 4-5 turn; 6-8 walk on and the run ends in a turn
+    np.testing.assert_array_equal(free_steps_ahead(actions, static), [3, 2, 1, 0, -1, -1, -1, -1, -1, -1, -1])
+
+
+def test_explore_by_free_space_turns_until_the_view_is_open(place_model, two_room_data, tmp_path):
+    """With free_space on, a refused move starts a turn that lasts until the head sees room
+    ahead, a move it foresees as refused is not tried, and a place model without the head is
+    refused in one line."""
+    import json
+
+    from safetensors import safe_open
+    from safetensors.torch import load_file, save_file
+
+    from nolo.actions import Action
+    from nolo.navigation import HierarchicalNavigator
+
+    path = place_model[0]
+    scene = Dataset(two_room_data).scenes()[0]
+    labels = scene.labels("ground_truth")
+    nav = HierarchicalNavigator(path, free_space=True)
+    nav.reset(scene.frames(), scene.goal_image(scene.goals[0]), labels.actions, context_static=labels.static, seed=0)
+    nav.act(scene.frames()[0])
+    assert nav.free.shape == (4,) and abs(float(nav.free.sum()) - 1) < 1e-5
+    nav.explore_turns, nav.free = 0, np.array([0.05, 0.05, 0.5, 0.4])
+    assert nav._explore(blocked=False) == Action.MOVE_FORWARD
+    turn = nav._explore(blocked=True)
+    assert turn in (Action.TURN_LEFT, Action.TURN_RIGHT) and nav.explore_turns == 11
+    nav.free = np.array([0.9, 0.05, 0.03, 0.02])  # still a wall: keep turning the same way
+    assert nav._explore(blocked=False) == turn
+    nav.free = np.array([0.1, 0.1, 0.4, 0.4])  # room ahead: go
+    assert nav._explore(blocked=False) == Action.MOVE_FORWARD and nav.explore_turns == 0
+    nav.free = np.array([0.9, 0.05, 0.03, 0.02])  # foreseen refusal: turn without the bump
+    assert nav._explore(blocked=False) in (Action.TURN_LEFT, Action.TURN_RIGHT)
+    with safe_open(str(path), framework="pt") as f:
+        meta = dict(f.metadata())
+    config = json.loads(meta["config"])
+    del config["free_space"]
+    meta["config"] = json.dumps(config)
+    old = tmp_path / "old.safetensors"
+    save_file({k: v for k, v in load_file(str(path)).items() if not k.startswith("free_net.")}, str(old), metadata=meta)
+    with pytest.raises(ValueError, match="needs a place model with a free-space head"):
+        HierarchicalNavigator(old, free_space=True)
+    HierarchicalNavigator(old)  # without free_space it loads as before
 
 
 def test_goal_not_in_video_for_a_goal_of_another_scene(place_model, two_room_data, other_house):

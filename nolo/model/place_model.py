@@ -67,6 +67,10 @@ class PlaceModelConfig:
     descriptor, as in place models written before it existed, or trained with `pixel_steps` 0)."""
     pixel_dim: int = 256
     """Size of the pixel descriptor."""
+    free_space: bool = True
+    """A head that tells how many steps a view has free ahead of it (`FREE_BINS`), learned
+    from where the videos' own forward moves were refused (False: none, as in place models
+    written before it existed, or trained with `free_steps` 0)."""
 
     def __post_init__(self) -> None:
         if self.max_steps < 2:
@@ -75,6 +79,11 @@ class PlaceModelConfig:
             raise ValueError("embed_dim, hidden, feature_dim and pixel_dim must be positive")
         if self.pixel_size < 0 or self.pixel_size % 16 or 0 < self.pixel_size < 32:
             raise ValueError(f"pixel_size must be 0 or a multiple of 16 of at least 32, got {self.pixel_size}")
+
+
+FREE_BINS = (0, 1, 3, 6)
+"""Lower edges, in forward steps, of the free-space head's classes: 0 (the next step is
+refused), 1-2, 3-5, 6 or more."""
 
 
 @dataclass
@@ -147,6 +156,18 @@ class PlaceModel(nn.Module):
         # the mean feature of the training videos: centres views when there is no video to centre on
         self.register_buffer("global_mean", torch.zeros(cfg.feature_dim))
         self.pixels = PixelDescriptor(cfg) if cfg.pixel_size else None
+        self.free_net = nn.Sequential(
+            nn.LayerNorm(cfg.feature_dim),
+            nn.Linear(cfg.feature_dim, cfg.hidden), nn.GELU(), nn.Dropout(cfg.dropout),
+            nn.Linear(cfg.hidden, len(FREE_BINS)),
+        ) if cfg.free_space else None
+
+    def free_logits(self, features: Tensor, mean: Tensor) -> Tensor:
+        """(..., len(FREE_BINS)) logits of how many steps are free ahead of each view (its
+        frozen features, centred on ``mean`` as in `embed`)."""
+        if self.free_net is None:
+            raise ValueError("this place model has no free-space head: train it with `nolo train-place --free-steps 1500`")
+        return self.free_net(features - mean)
 
     @torch.no_grad()
     def describe(self, small: Tensor, mean: Tensor, batch: int = 256) -> Tensor:
@@ -214,6 +235,7 @@ def load_place_model(path: str | os.PathLike) -> PlaceModel:
     try:
         fields = json.loads(meta["config"])
         fields.setdefault("pixel_size", 0)  # written before the pixel descriptor: none
+        fields.setdefault("free_space", False)  # written before the free-space head: none
         cfg = PlaceModelConfig(**fields)
     except (KeyError, TypeError, ValueError) as exc:
         raise ValueError(f"place model {path}: bad config metadata ({exc})") from None

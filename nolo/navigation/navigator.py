@@ -59,7 +59,7 @@ import torch
 from nolo.actions import Action
 from nolo.fileio import content_digest
 from nolo.navigation.graph import ContextGraph, GraphConfig
-from nolo.navigation.localisation import LocaliserConfig, ParticleLocaliser
+from nolo.navigation.localisation import LOCALISER_METHODS, LocaliserConfig, make_localiser
 from nolo.navigation.obstacles import ObstacleMemory
 from nolo.navigation.odometry import wrap
 
@@ -217,6 +217,15 @@ class NavigatorConfig:
     approach to a look-alike, a waypoint behind a wall): it drops its pose estimate and ..."""
     escape_steps: int = 16
     """... walks as the collector does for this many steps, approach off, before it plans again."""
+    free_space: bool = False
+    """Walk as the collector does (exploring, escaping) by the place model's free-space head
+    (`nolo train-place --free-steps`): after a refused move, turn until the view has room ahead
+    (`free_open`) instead of 1-3 turns at random, and turn before a forward move the head says
+    would be refused (`free_refused`)."""
+    free_open: float = 0.5
+    """P(at least 3 steps free ahead) at which a turning robot goes forward again."""
+    free_refused: float = 0.8
+    """P(the next forward move is refused) at which the robot turns instead of trying it."""
 
 
 OBJECT_SCALES = (1.4, 1.2, 1.0, 0.85, 0.7, 0.55, 0.45, 0.35, 0.28)
@@ -367,6 +376,8 @@ class HierarchicalNavigator:
             setattr(target, field_name, _option_value(k, getattr(target, field_name), v))
         if cfg.goal_match not in GOAL_MATCHES:
             raise ValueError(f"goal_match must be one of {', '.join(GOAL_MATCHES)}, got {cfg.goal_match!r}")
+        if cfg.localiser.method not in LOCALISER_METHODS:
+            raise ValueError(f"localiser.method must be one of {', '.join(LOCALISER_METHODS)}, got {cfg.localiser.method!r}")
         if cfg.view_match not in VIEW_MATCHES:
             raise ValueError(f"view_match must be one of {', '.join(VIEW_MATCHES)}, got {cfg.view_match!r}")
         if cfg.pixel_temperature <= 0:
@@ -392,6 +403,9 @@ class HierarchicalNavigator:
             which = "view_match" if cfg.view_match.startswith("pixels") else "goal_match"
             raise ValueError(f"{which}={getattr(cfg, which)} needs a place model with a pixel descriptor; "
                              f"{place_model} has none (train it with `nolo train-place --pixel-steps 800`)")
+        if cfg.free_space and self.model.free_net is None:
+            raise ValueError(f"free_space=true needs a place model with a free-space head; {place_model} has none "
+                             f"(train it with `nolo train-place --free-steps 1500`)")
         self.encoder = build_goal_encoder(self.mcfg.encoder, self.mcfg.encoder_weights)
         self.turn = math.radians(self.mcfg.turn_degrees)
         if feature_cache is not None:
@@ -633,7 +647,7 @@ class HierarchicalNavigator:
         self.localiser = None
         if self.map["graph"] is not None:
             if "localiser" not in self.map:  # its look-up tables are built once per map
-                self.map["localiser"] = ParticleLocaliser(self.map["graph"].poses, self.turn, self.cfg.localiser)
+                self.map["localiser"] = make_localiser(self.map["graph"].poses, self.turn, self.cfg.localiser)
             # its own particles over the shared tables: navigators made by spawn() share the map
             self.localiser = copy.copy(self.map["localiser"])
             self.localiser.rng = self.rng
@@ -648,6 +662,8 @@ class HierarchicalNavigator:
         self.at_goal_steps = 0
         self.explore_turns = 0
         self.explore_dir = int(Action.TURN_LEFT)
+        self.free = None  # this view's free-space probabilities (FREE_BINS), with cfg.free_space
+        self.trust_forward = False  # a full turn found no open view: try forward whatever the head says
         self.look_around = 0
         self.own_xy = (0.0, 0.0)  # the robot's own odometry, map-free: what the progress check reads
         self.own_heading = 0.0
@@ -750,6 +766,8 @@ class HierarchicalNavigator:
         forward until blocked, then 1-3 turns one way."""
         if self.local_action is not None and not collector:
             return self.local_action
+        if self.free is not None:
+            return self._explore_free(blocked)
         if self.explore_turns > 0:
             self.explore_turns -= 1
             return self.explore_dir
@@ -759,6 +777,31 @@ class HierarchicalNavigator:
                 self.explore_dir = int(Action.TURN_RIGHT if self.explore_dir == Action.TURN_LEFT else Action.TURN_LEFT)
             return self.explore_dir
         return int(Action.MOVE_FORWARD)
+
+    def _explore_free(self, blocked: bool) -> int:
+        """The collector's walk by the free-space head: forward while the view has room, and
+        after a refused move (or before one the head foresees) turn one way until it has."""
+        cfg = self.cfg
+        refused, open_ = float(self.free[0]), float(self.free[2:].sum())
+        if self.explore_turns > 0:
+            if open_ >= cfg.free_open:
+                self.explore_turns = 0
+                return int(Action.MOVE_FORWARD)
+            self.explore_turns -= 1
+            if self.explore_turns == 0:  # a whole turn and nothing open: forward, whatever the head says
+                self.trust_forward = True
+            return self.explore_dir
+        if blocked or (refused >= cfg.free_refused and not self.trust_forward):
+            self.trust_forward = False
+            self.explore_turns = self.bins_per_turn() - 1
+            if self.rng.random() < 0.3:
+                self.explore_dir = int(Action.TURN_RIGHT if self.explore_dir == Action.TURN_LEFT else Action.TURN_LEFT)
+            return self.explore_dir
+        return int(Action.MOVE_FORWARD)
+
+    def bins_per_turn(self) -> int:
+        """Turns in a whole circle."""
+        return max(1, int(round(2 * math.pi / self.turn)))
 
     def spawn(self) -> HierarchicalNavigator:
         """Another navigator for one more episode at a time (`act_together`): it shares this
@@ -820,6 +863,8 @@ class HierarchicalNavigator:
             self._track(*self.localiser.estimate())
             self.match_max = float(match.max())
             self.last_match = match  # per node, this step's view match (probes read it)
+        if self.cfg.free_space:
+            self.free = self.model.free_logits(feats[0], self.map["mean"]).softmax(-1).numpy()
         to_goal = self.model.pair(e_obs, self.goal_embedding)
         self.local_action = None if self.local is None else int(self.local.act(frame))
         goal_cos = float(unit @ self.goal_unit)

@@ -49,7 +49,8 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor
 
-from nolo.model.place_model import PlaceModel, PlaceModelConfig, save_place_model
+from nolo.actions import Action
+from nolo.model.place_model import FREE_BINS, PlaceModel, PlaceModelConfig, save_place_model
 from nolo.navigation.odometry import ARRIVED, dead_reckon, plan_steps, same_place
 
 
@@ -94,6 +95,13 @@ class PlaceTrainConfig:
     """InfoNCE temperature tau."""
     pixel_positive: float = 2.0
     """A positive is within this many steps (and one turn) of its anchor by odometry."""
+    free_steps: int = 1500
+    """Updates of the free-space head after the pair head (0: no head). Each frame of a
+    training video whose next move is MoveForward is labelled with the steps the walk went on
+    before a forward move was refused (`free_steps_ahead`); frames whose run ends otherwise
+    are left out."""
+    free_lr: float = 1e-3
+    """AdamW learning rate of the free-space head (cosine decay to 10 %)."""
     seed: int = 0
     """Seeds the model's initialisation and the pair draws."""
     threads: int | None = None
@@ -104,6 +112,8 @@ class PlaceTrainConfig:
             self.model = PlaceModelConfig(**self.model)
         if self.steps < 1 or self.batch_size < 8:
             raise ValueError(f"steps must be >= 1 and batch_size >= 8, got {self.steps} and {self.batch_size}")
+        if self.free_steps < 0:
+            raise ValueError(f"free_steps must be >= 0, got {self.free_steps}")
         if self.pixel_steps < 0 or self.pixel_videos < 1 or self.pixel_frames < 2 or self.pixel_temperature <= 0:
             raise ValueError(f"need pixel_steps >= 0, pixel_videos >= 1, pixel_frames >= 2 and pixel_temperature > 0, "
                              f"got {self.pixel_steps}, {self.pixel_videos}, {self.pixel_frames}, {self.pixel_temperature}")
@@ -125,6 +135,27 @@ class VideoOdometry:
     revisits: list[np.ndarray]  # per frame: frames within revisit_radius steps
     house: str  # family and topology: videos of one house (other layouts) are never 'foreign'
     small: Tensor | None = None  # (N, 3, S, S) uint8 frames for the pixel descriptor
+    free: np.ndarray | None = None  # (N,) `free_steps_ahead` of every frame (-1: unknown)
+
+
+def free_steps_ahead(actions: np.ndarray, static: np.ndarray) -> np.ndarray:
+    """Per frame of a video (N - 1 labelled pairs): how many forward moves the walk made from it
+    before one was refused (a MoveForward pair flagged static), where its next move is
+    MoveForward and that run ends in a refused move; -1 elsewhere (the next move is a turn, or
+    the run ends in a turn or at the end of the video: how far it was free is not known)."""
+    actions = np.asarray(actions, dtype=np.int64)
+    static = np.asarray(static, dtype=bool)
+    out = np.full(len(actions) + 1, -1, dtype=np.int64)
+    ahead = -1  # free steps from the next frame on, -1 unknown
+    for t in range(len(actions) - 1, -1, -1):
+        if actions[t] != Action.MOVE_FORWARD:
+            ahead = -1
+        elif static[t]:
+            ahead = 0
+        elif ahead >= 0:
+            ahead += 1
+        out[t] = ahead
+    return out
 
 
 def scene_features(scene, cfg: PlaceModelConfig, cache_root: str | os.PathLike, encoder=None, log=print) -> Tensor:
@@ -167,7 +198,8 @@ def load_videos(datasets: list[str | os.PathLike], cfg: PlaceTrainConfig, log=pr
                 from nolo.model.place_model import pixel_frames
 
                 small = pixel_frames(scene.frames(), cfg.model.pixel_size)
-            videos.append(VideoOdometry(scene.scene_id, feats, feats.mean(0), poses, revisits, house, small))
+            free = free_steps_ahead(labels.actions, labels.static)
+            videos.append(VideoOdometry(scene.scene_id, feats, feats.mean(0), poses, revisits, house, small, free))
     if not videos:
         raise ValueError(f"no {cfg.split} videos to train a place model in {', '.join(map(str, datasets))}")
     return videos
@@ -341,6 +373,56 @@ def train_pixel_descriptor(model: PlaceModel, videos: list[VideoOdometry], cfg: 
     return running
 
 
+def free_space_losses(model: PlaceModel, features: Tensor, mean: Tensor, target: Tensor, weight: Tensor) -> dict[str, Tensor]:
+    """Cross-entropy of the free-space head over `FREE_BINS`, each class weighted by the inverse
+    of its share of the training frames (most labelled frames are right at a wall)."""
+    logits = model.free_logits(features, mean)
+    loss = F.cross_entropy(logits, target, weight=weight)
+    with torch.no_grad():
+        acc = (logits.argmax(-1) == target).float().mean()
+    return {"loss/free_space": loss, "metric/free_space_acc": acc}
+
+
+def train_free_space(model: PlaceModel, videos: list[VideoOdometry], cfg: PlaceTrainConfig, progress: bool) -> dict[str, float]:
+    """`free_steps` updates of ``model.free_net`` on every labelled frame of the videos; the
+    rest of the model is left as it is."""
+    from tqdm import tqdm
+
+    feats, means, target = [], [], []
+    for v in videos:
+        keep = np.flatnonzero(v.free >= 0)
+        feats.append(v.features[torch.from_numpy(keep)])
+        means.append(v.mean.expand(len(keep), -1))
+        target.append(np.searchsorted(FREE_BINS, v.free[keep], side="right") - 1)
+    feats, means = torch.cat(feats), torch.cat(means)
+    target = torch.from_numpy(np.concatenate(target))
+    if len(target) == 0:
+        raise ValueError("no frame of the training videos has a known free space ahead (no refused forward move)")
+    counts = torch.bincount(target, minlength=len(FREE_BINS)).float()
+    weight = torch.where(counts > 0, counts.sum() / (len(FREE_BINS) * counts.clamp(min=1)), torch.zeros(()))
+    gen = torch.Generator().manual_seed(cfg.seed + 2)
+    opt = torch.optim.AdamW(model.free_net.parameters(), lr=cfg.free_lr, weight_decay=cfg.weight_decay)
+    sched = torch.optim.lr_scheduler.LambdaLR(
+        opt, lambda s: 0.1 + 0.9 * 0.5 * (1 + math.cos(math.pi * min(s, cfg.free_steps) / cfg.free_steps)))
+    model.free_net.train()
+    running: dict[str, float] = {}
+    bar = tqdm(range(cfg.free_steps), desc="train-place free space", disable=not progress, mininterval=2.0)
+    for step in bar:
+        idx = torch.randint(len(target), (cfg.batch_size,), generator=gen)
+        losses = free_space_losses(model, feats[idx], means[idx], target[idx], weight)
+        opt.zero_grad(set_to_none=True)
+        losses["loss/free_space"].backward()
+        opt.step()
+        sched.step()
+        for k, v in losses.items():
+            v = float(v.detach())
+            running[k] = 0.98 * running.get(k, v) + 0.02 * v
+        if step % 50 == 0:
+            bar.set_postfix(loss=f"{running['loss/free_space']:.3f}", acc=f"{running['metric/free_space_acc']:.3f}")
+    model.free_net.eval()
+    return running
+
+
 def train_place_model(datasets: list[str | os.PathLike], out: str | os.PathLike, cfg: PlaceTrainConfig | None = None,
                       log=print, progress: bool = True) -> dict:
     """Train on the `cfg.split` scenes of every dataset; write the model to ``out`` (safetensors,
@@ -360,10 +442,14 @@ def train_place_model(datasets: list[str | os.PathLike], out: str | os.PathLike,
     t0 = time.time()
     videos = load_videos(datasets, cfg, log=log)
     log(f"place model: {len(videos)} videos, {sum(len(v.poses) for v in videos)} frames ({time.time() - t0:.0f} s to load)")
-    model = PlaceModel(cfg.model if cfg.pixel_steps else replace(cfg.model, pixel_size=0))  # untrained: not written
+    model_cfg = cfg.model if cfg.pixel_steps else replace(cfg.model, pixel_size=0)  # untrained parts are not written
+    free = cfg.free_steps > 0 and any((v.free >= 0).any() for v in videos)
+    if cfg.free_steps and not free:
+        log("place model: no forward move of the videos was refused, so no free-space head is trained")
+    model = PlaceModel(model_cfg if free else replace(model_cfg, free_space=False))
     with torch.no_grad():
         model.global_mean.copy_(torch.stack([v.mean for v in videos]).mean(0))
-    head = [p for name, p in model.named_parameters() if not name.startswith("pixels.")]
+    head = [p for name, p in model.named_parameters() if not name.startswith(("pixels.", "free_net."))]
     opt = torch.optim.AdamW(head, lr=cfg.lr, weight_decay=cfg.weight_decay)
     sched = torch.optim.lr_scheduler.LambdaLR(opt, lambda s: 0.1 + 0.9 * 0.5 * (1 + math.cos(math.pi * min(s, cfg.steps) / cfg.steps)))
     sampler = PairSampler(videos, cfg, cfg.seed)
@@ -389,6 +475,8 @@ def train_place_model(datasets: list[str | os.PathLike], out: str | os.PathLike,
     model.eval()
     if model.pixels is not None and cfg.pixel_steps:
         running.update(train_pixel_descriptor(model, videos, cfg, progress))
+    if model.free_net is not None:
+        running.update(train_free_space(model, videos, cfg, progress))
     summary = {k: round(v, 4) for k, v in running.items()}
     extra = {"train": asdict(cfg), "datasets": [str(d) for d in datasets], "videos": len(videos),
              "seconds": round(time.time() - t0, 1), "final": summary}
