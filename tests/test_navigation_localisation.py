@@ -3,10 +3,9 @@
 import math
 
 import numpy as np
-import pytest
 
 from nolo.actions import Action
-from nolo.navigation.localisation import LocaliserConfig, MonteCarloLocaliser, ParticleLocaliser, make_localiser
+from nolo.navigation.localisation import LocaliserConfig, ParticleLocaliser
 
 TURN = math.radians(30)
 
@@ -29,11 +28,10 @@ def _match(nodes: np.ndarray, pose, rng) -> np.ndarray:
     return np.exp(-0.5 * (d / 0.8) ** 2) * (dh < TURN * 1.5) + 0.01 * rng.random(len(nodes))
 
 
-@pytest.mark.parametrize("method", ["hypotheses", "mcl"])
-def test_particles_follow_a_robot_walking_the_walk_and_a_refused_move_moves_none(method):
+def test_particles_follow_a_robot_walking_the_walk_and_a_refused_move_moves_none():
     nodes = _square_walk()
     rng = np.random.default_rng(1)
-    loc = make_localiser(nodes, TURN, LocaliserConfig(method=method), np.random.default_rng(0))
+    loc = ParticleLocaliser(nodes, TURN, LocaliserConfig())
     x, y, h = nodes[2]
     loc.observe(_match(nodes, (x, y, h), rng))
     for blocked in [False] * 6 + [True] * 2:
@@ -62,32 +60,3 @@ def test_a_view_matching_few_nodes_weighs_particles_as_the_full_grid_does():
         full.observe(np.where(match > 0, match, 0.0) + np.where(match > 0, 0.0, 1e-300))
     assert np.allclose(sparse.logw, full.logw, rtol=0, atol=1e-12)
     assert sparse.logw.max() > full.logw.min()  # the matching nodes' particles gained weight
-
-
-def test_monte_carlo_particles_gather_on_the_robot_and_a_lost_robot_is_found_again():
-    """MCL: after a few views the particles' weight sits near the robot; carried to the wrong
-    place (a kidnapped robot), the particles drawn from the views find it again."""
-    nodes = _square_walk()
-    rng = np.random.default_rng(3)
-    loc = MonteCarloLocaliser(nodes, TURN, LocaliserConfig(method="mcl", particles=1500), np.random.default_rng(0))
-    x, y, h = nodes[3]
-    for _ in range(5):
-        loc.observe(_match(nodes, (x, y, h), rng))
-        loc.move(Action.MOVE_FORWARD, blocked=False)
-        x, y = x + math.cos(h), y + math.sin(h)
-    loc.observe(_match(nodes, (x, y, h), rng))
-    near = np.hypot(loc.x - x, loc.y - y) < 1.5
-    assert np.exp(loc.logw)[near].sum() > 0.5
-    x, y, h = nodes[30]  # kidnapped: the moves say nothing of this
-    for _ in range(12):
-        loc.observe(_match(nodes, (x, y, h), rng))
-        loc.move(Action.MOVE_FORWARD, blocked=False)
-        x, y = x + math.cos(h), y + math.sin(h)
-    loc.observe(_match(nodes, (x, y, h), rng))
-    (ex, ey, eh), margin = loc.estimate()
-    assert math.hypot(ex - x, ey - y) < 1.5 and margin > 0
-
-
-def test_an_unknown_localiser_method_is_refused():
-    with pytest.raises(ValueError, match="localiser.method"):
-        make_localiser(_square_walk(), TURN, LocaliserConfig(method="kalman"))

@@ -59,7 +59,7 @@ import torch
 from nolo.actions import Action
 from nolo.fileio import content_digest
 from nolo.navigation.graph import ContextGraph, GraphConfig
-from nolo.navigation.localisation import LOCALISER_METHODS, LocaliserConfig, make_localiser
+from nolo.navigation.localisation import LocaliserConfig, ParticleLocaliser
 from nolo.navigation.obstacles import ObstacleMemory
 from nolo.navigation.odometry import wrap
 
@@ -376,8 +376,6 @@ class HierarchicalNavigator:
             setattr(target, field_name, _option_value(k, getattr(target, field_name), v))
         if cfg.goal_match not in GOAL_MATCHES:
             raise ValueError(f"goal_match must be one of {', '.join(GOAL_MATCHES)}, got {cfg.goal_match!r}")
-        if cfg.localiser.method not in LOCALISER_METHODS:
-            raise ValueError(f"localiser.method must be one of {', '.join(LOCALISER_METHODS)}, got {cfg.localiser.method!r}")
         if cfg.view_match not in VIEW_MATCHES:
             raise ValueError(f"view_match must be one of {', '.join(VIEW_MATCHES)}, got {cfg.view_match!r}")
         if cfg.pixel_temperature <= 0:
@@ -647,7 +645,7 @@ class HierarchicalNavigator:
         self.localiser = None
         if self.map["graph"] is not None:
             if "localiser" not in self.map:  # its look-up tables are built once per map
-                self.map["localiser"] = make_localiser(self.map["graph"].poses, self.turn, self.cfg.localiser)
+                self.map["localiser"] = ParticleLocaliser(self.map["graph"].poses, self.turn, self.cfg.localiser)
             # its own particles over the shared tables: navigators made by spawn() share the map
             self.localiser = copy.copy(self.map["localiser"])
             self.localiser.rng = self.rng
