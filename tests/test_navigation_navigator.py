@@ -178,10 +178,11 @@ def test_free_steps_ahead_counts_the_moves_to_the_next_refused_one():
 
 
 def test_explore_by_free_space_turns_until_the_view_is_open(place_model, two_room_data, tmp_path):
-    """With free_space on, a refused move starts a turn that lasts until the head sees room
-    ahead, a move it foresees as refused is not tried, and a place model without the head is
-    refused in one line."""
+    """With free_space on (the default), a refused move starts a turn that lasts until the head
+    sees room ahead, a move it foresees as refused is not tried, and a place model without the
+    head walks as the collector does, with a warning."""
     import json
+    import warnings
 
     from safetensors import safe_open
     from safetensors.torch import load_file, save_file
@@ -192,7 +193,7 @@ def test_explore_by_free_space_turns_until_the_view_is_open(place_model, two_roo
     path = place_model[0]
     scene = Dataset(two_room_data).scenes()[0]
     labels = scene.labels("ground_truth")
-    nav = HierarchicalNavigator(path, free_space=True)
+    nav = HierarchicalNavigator(path)
     nav.reset(scene.frames(), scene.goal_image(scene.goals[0]), labels.actions, context_static=labels.static, seed=0)
     nav.act(scene.frames()[0])
     assert nav.free.shape == (4,) and abs(float(nav.free.sum()) - 1) < 1e-5
@@ -213,9 +214,14 @@ def test_explore_by_free_space_turns_until_the_view_is_open(place_model, two_roo
     meta["config"] = json.dumps(config)
     old = tmp_path / "old.safetensors"
     save_file({k: v for k, v in load_file(str(path)).items() if not k.startswith("free_net.")}, str(old), metadata=meta)
-    with pytest.raises(ValueError, match="needs a place model with a free-space head"):
-        HierarchicalNavigator(old, free_space=True)
-    HierarchicalNavigator(old)  # without free_space it loads as before
+    with pytest.warns(UserWarning, match="has no free-space head"):
+        nav = HierarchicalNavigator(old)
+    nav.reset(scene.frames(), scene.goal_image(scene.goals[0]), labels.actions, context_static=labels.static, seed=0)
+    nav.act(scene.frames()[0])
+    assert nav.free is None  # the collector's walk, as before the head
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        HierarchicalNavigator(old, free_space=False)
 
 
 def test_goal_not_in_video_for_a_goal_of_another_scene(place_model, two_room_data, other_house):

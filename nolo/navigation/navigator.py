@@ -49,6 +49,7 @@ from __future__ import annotations
 import copy
 import math
 import os
+import warnings
 from collections import OrderedDict, deque
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -217,11 +218,13 @@ class NavigatorConfig:
     approach to a look-alike, a waypoint behind a wall): it drops its pose estimate and ..."""
     escape_steps: int = 16
     """... walks as the collector does for this many steps, approach off, before it plans again."""
-    free_space: bool = False
+    free_space: bool = True
     """Walk as the collector does (exploring, escaping) by the place model's free-space head
-    (`nolo train-place --free-steps`): after a refused move, turn until the view has room ahead
-    (`free_open`) instead of 1-3 turns at random, and turn before a forward move the head says
-    would be refused (`free_refused`)."""
+    (`nolo train-place --free-steps`, on by default): after a refused move, turn until the view
+    has room ahead (`free_open`) instead of 1-3 turns at random, and turn before a forward move
+    the head says would be refused (`free_refused`). A place model without the head (written
+    before it existed, or trained with `--free-steps 0`) walks as the collector does, with a
+    warning. Measured: a third of the collisions, and as many goals or more (docs/results.md)."""
     free_open: float = 0.5
     """P(at least 3 steps free ahead) at which a turning robot goes forward again."""
     free_refused: float = 0.8
@@ -401,9 +404,10 @@ class HierarchicalNavigator:
             which = "view_match" if cfg.view_match.startswith("pixels") else "goal_match"
             raise ValueError(f"{which}={getattr(cfg, which)} needs a place model with a pixel descriptor; "
                              f"{place_model} has none (train it with `nolo train-place --pixel-steps 800`)")
+        self.uses_free_space = cfg.free_space and self.model.free_net is not None
         if cfg.free_space and self.model.free_net is None:
-            raise ValueError(f"free_space=true needs a place model with a free-space head; {place_model} has none "
-                             f"(train it with `nolo train-place --free-steps 1500`)")
+            warnings.warn(f"{place_model} has no free-space head: the navigator explores as the collector walks "
+                          f"(train the place model again with `nolo train-place` for one, or set free_space=false)", stacklevel=2)
         self.encoder = build_goal_encoder(self.mcfg.encoder, self.mcfg.encoder_weights)
         self.turn = math.radians(self.mcfg.turn_degrees)
         if feature_cache is not None:
@@ -861,7 +865,7 @@ class HierarchicalNavigator:
             self._track(*self.localiser.estimate())
             self.match_max = float(match.max())
             self.last_match = match  # per node, this step's view match (probes read it)
-        if self.cfg.free_space:
+        if self.uses_free_space:
             self.free = self.model.free_logits(feats[0], self.map["mean"]).softmax(-1).numpy()
         to_goal = self.model.pair(e_obs, self.goal_embedding)
         self.local_action = None if self.local is None else int(self.local.act(frame))
