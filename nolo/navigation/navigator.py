@@ -410,6 +410,7 @@ class HierarchicalNavigator:
                           f"(train the place model again with `nolo train-place` for one, or set free_space=false)", stacklevel=2)
         self.encoder = build_goal_encoder(self.mcfg.encoder, self.mcfg.encoder_weights)
         self.turn = math.radians(self.mcfg.turn_degrees)
+        self.turns_per_circle = max(1, round(2 * math.pi / self.turn))
         if feature_cache is not None:
             from nolo.validation import check_output_dir
 
@@ -795,15 +796,11 @@ class HierarchicalNavigator:
             return self.explore_dir
         if blocked or (refused >= cfg.free_refused and not self.trust_forward):
             self.trust_forward = False
-            self.explore_turns = self.bins_per_turn() - 1
+            self.explore_turns = self.turns_per_circle - 1
             if self.rng.random() < 0.3:
                 self.explore_dir = int(Action.TURN_RIGHT if self.explore_dir == Action.TURN_LEFT else Action.TURN_LEFT)
             return self.explore_dir
         return int(Action.MOVE_FORWARD)
-
-    def bins_per_turn(self) -> int:
-        """Turns in a whole circle."""
-        return max(1, int(round(2 * math.pi / self.turn)))
 
     def spawn(self) -> HierarchicalNavigator:
         """Another navigator for one more episode at a time (`act_together`): it shares this

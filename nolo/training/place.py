@@ -347,30 +347,40 @@ def pixel_losses(model: PlaceModel, batch: dict[str, Tensor], temperature: float
     return {"loss/pixel_nce": loss, "metric/pixel_top1": top1}
 
 
-def train_pixel_descriptor(model: PlaceModel, videos: list[VideoOdometry], cfg: PlaceTrainConfig, progress: bool) -> dict[str, float]:
-    """`pixel_steps` InfoNCE updates of ``model.pixels``; the pair head is left as it is."""
+def _train_part(module: torch.nn.Module, steps: int, lr: float, lr_floor: float, cfg: PlaceTrainConfig,
+                next_losses, loss_key: str, desc: str, progress: bool) -> dict[str, float]:
+    """`steps` AdamW updates of one part of the place model on ``next_losses()`` (a dict of
+    tensors, ``loss_key`` the one minimised), learning rate cosine-decayed to ``lr_floor`` of
+    ``lr``; returns the running means of every logged value. The rest of the model is left as it is."""
     from tqdm import tqdm
 
-    sampler = FrameSampler(videos, cfg, cfg.seed + 1)
-    opt = torch.optim.AdamW(model.pixels.parameters(), lr=cfg.pixel_lr, weight_decay=cfg.weight_decay)
+    opt = torch.optim.AdamW(module.parameters(), lr=lr, weight_decay=cfg.weight_decay)
     sched = torch.optim.lr_scheduler.LambdaLR(
-        opt, lambda s: 0.05 + 0.95 * 0.5 * (1 + math.cos(math.pi * min(s, cfg.pixel_steps) / cfg.pixel_steps)))
-    model.pixels.train()
+        opt, lambda s: lr_floor + (1 - lr_floor) * 0.5 * (1 + math.cos(math.pi * min(s, steps) / steps)))
+    module.train()
     running: dict[str, float] = {}
-    bar = tqdm(range(cfg.pixel_steps), desc="train-place pixels", disable=not progress, mininterval=2.0)
+    bar = tqdm(range(steps), desc=desc, disable=not progress, mininterval=2.0)
     for step in bar:
-        losses = pixel_losses(model, sampler.sample(), cfg.pixel_temperature)
+        losses = next_losses()
         opt.zero_grad(set_to_none=True)
-        losses["loss/pixel_nce"].backward()
+        losses[loss_key].backward()
         opt.step()
         sched.step()
         for k, v in losses.items():
             v = float(v.detach())
             running[k] = 0.98 * running.get(k, v) + 0.02 * v
         if step % 20 == 0:
-            bar.set_postfix(nce=f"{running['loss/pixel_nce']:.3f}", top1=f"{running['metric/pixel_top1']:.3f}")
-    model.pixels.eval()
+            bar.set_postfix({k.split("/")[-1]: f"{v:.3f}" for k, v in running.items()})
+    module.eval()
     return running
+
+
+def train_pixel_descriptor(model: PlaceModel, videos: list[VideoOdometry], cfg: PlaceTrainConfig, progress: bool) -> dict[str, float]:
+    """`pixel_steps` InfoNCE updates of ``model.pixels``; the pair head is left as it is."""
+    sampler = FrameSampler(videos, cfg, cfg.seed + 1)
+    return _train_part(model.pixels, cfg.pixel_steps, cfg.pixel_lr, 0.05, cfg,
+                       lambda: pixel_losses(model, sampler.sample(), cfg.pixel_temperature),
+                       "loss/pixel_nce", "train-place pixels", progress)
 
 
 def free_space_losses(model: PlaceModel, features: Tensor, mean: Tensor, target: Tensor, weight: Tensor) -> dict[str, Tensor]:
@@ -386,41 +396,26 @@ def free_space_losses(model: PlaceModel, features: Tensor, mean: Tensor, target:
 def train_free_space(model: PlaceModel, videos: list[VideoOdometry], cfg: PlaceTrainConfig, progress: bool) -> dict[str, float]:
     """`free_steps` updates of ``model.free_net`` on every labelled frame of the videos; the
     rest of the model is left as it is."""
-    from tqdm import tqdm
-
-    feats, means, target = [], [], []
-    for v in videos:
+    feats, video, target = [], [], []
+    for i, v in enumerate(videos):
         keep = np.flatnonzero(v.free >= 0)
         feats.append(v.features[torch.from_numpy(keep)])
-        means.append(v.mean.expand(len(keep), -1))
+        video.append(np.full(len(keep), i))
         target.append(np.searchsorted(FREE_BINS, v.free[keep], side="right") - 1)
-    feats, means = torch.cat(feats), torch.cat(means)
-    target = torch.from_numpy(np.concatenate(target))
+    feats, means = torch.cat(feats), torch.stack([v.mean for v in videos])
+    video, target = torch.from_numpy(np.concatenate(video)), torch.from_numpy(np.concatenate(target))
     if len(target) == 0:
         raise ValueError("no frame of the training videos has a known free space ahead (no refused forward move)")
     counts = torch.bincount(target, minlength=len(FREE_BINS)).float()
     weight = torch.where(counts > 0, counts.sum() / (len(FREE_BINS) * counts.clamp(min=1)), torch.zeros(()))
     gen = torch.Generator().manual_seed(cfg.seed + 2)
-    opt = torch.optim.AdamW(model.free_net.parameters(), lr=cfg.free_lr, weight_decay=cfg.weight_decay)
-    sched = torch.optim.lr_scheduler.LambdaLR(
-        opt, lambda s: 0.1 + 0.9 * 0.5 * (1 + math.cos(math.pi * min(s, cfg.free_steps) / cfg.free_steps)))
-    model.free_net.train()
-    running: dict[str, float] = {}
-    bar = tqdm(range(cfg.free_steps), desc="train-place free space", disable=not progress, mininterval=2.0)
-    for step in bar:
+
+    def next_losses():
         idx = torch.randint(len(target), (cfg.batch_size,), generator=gen)
-        losses = free_space_losses(model, feats[idx], means[idx], target[idx], weight)
-        opt.zero_grad(set_to_none=True)
-        losses["loss/free_space"].backward()
-        opt.step()
-        sched.step()
-        for k, v in losses.items():
-            v = float(v.detach())
-            running[k] = 0.98 * running.get(k, v) + 0.02 * v
-        if step % 50 == 0:
-            bar.set_postfix(loss=f"{running['loss/free_space']:.3f}", acc=f"{running['metric/free_space_acc']:.3f}")
-    model.free_net.eval()
-    return running
+        return free_space_losses(model, feats[idx], means[video[idx]], target[idx], weight)
+
+    return _train_part(model.free_net, cfg.free_steps, cfg.free_lr, 0.1, cfg, next_losses,
+                       "loss/free_space", "train-place free space", progress)
 
 
 def train_place_model(datasets: list[str | os.PathLike], out: str | os.PathLike, cfg: PlaceTrainConfig | None = None,
