@@ -224,6 +224,69 @@ def test_explore_by_free_space_turns_until_the_view_is_open(place_model, two_roo
         HierarchicalNavigator(old, free_space=False)
 
 
+def _goal_signals(nav, frame):
+    """The place model's outputs for ``frame`` against the navigator's goal (what `_decide` reads)."""
+    import torch
+
+    with torch.no_grad():
+        return nav.model.pair(nav._embed(nav._features(frame[None]))[0], nav.goal_embedding)
+
+
+def test_unstick_by_free_space_turns_until_the_view_is_open(place_model, two_room_data):
+    """free_unstick: a blocked move off the map starts a turn one way that lasts until the head
+    sees room ahead (at most half a turn), then a step."""
+    from nolo.actions import Action
+    from nolo.navigation import HierarchicalNavigator
+
+    scene = Dataset(two_room_data).scenes()[0]
+    frames, labels = scene.frames(), scene.labels("ground_truth")
+    nav = HierarchicalNavigator(place_model[0], free_unstick=True, approach_threshold=2.0)
+    nav.reset(frames, scene.goal_image(scene.goals[0]), labels.actions, context_static=labels.static, seed=0)
+    nav.act(frames[0])
+    to_goal = _goal_signals(nav, frames[0])
+    nav.pose, nav.last_mode = None, "explore"
+    wall, room = np.array([0.9, 0.05, 0.03, 0.02]), np.array([0.1, 0.1, 0.4, 0.4])
+    nav.free = wall
+    turn, mode = nav._decide(to_goal, True, {}, 0.0)
+    assert mode == "unstick" and turn in (Action.TURN_LEFT, Action.TURN_RIGHT)
+    assert nav.unstick_turns == nav.turns_per_circle // 2
+    assert nav._decide(to_goal, False, {}, 0.0) == (turn, "unstick")  # still a wall: the same way
+    nav.free = room
+    assert nav._decide(to_goal, False, {}, 0.0) == (Action.MOVE_FORWARD, "unstick") and nav.unstick_turns == 0
+    nav.free = wall  # a wall all round: half a turn, then a step whatever the head says
+    turn, _ = nav._decide(to_goal, True, {}, 0.0)
+    acts = [nav._decide(to_goal, False, {}, 0.0)[0] for _ in range(nav.turns_per_circle // 2)]
+    assert acts == [turn] * (len(acts) - 1) + [Action.MOVE_FORWARD]
+
+
+def test_face_once_lets_the_action_head_steer_at_a_goal_node(place_model, two_room_data):
+    """At a goal node the robot turns to the node's view; with face_once it is not turned back
+    there after the action head turned it away."""
+    import math
+
+    from nolo.actions import Action
+    from nolo.navigation import HierarchicalNavigator
+
+    scene = Dataset(two_room_data).scenes()[0]
+    frames, labels = scene.frames(), scene.labels("ground_truth")
+    modes = {}
+    for face_once in (False, True):
+        nav = HierarchicalNavigator(place_model[0], face_once=face_once, approach_threshold=2.0)
+        nav.reset(frames, scene.goal_image(scene.goals[0]), labels.actions, context_static=labels.static, seed=0)
+        nav.act(frames[0])
+        to_goal = _goal_signals(nav, frames[0])
+        g, nav.goal_in_video, nav.last_mode = nav.map["graph"], True, "navigate"
+        node = int(nav.active_goals[np.argmax(nav.goal_scores[nav.active_goals])])
+        x, y, h = (float(v) for v in g.poses[node])
+        nav.pose = (x, y, h + math.pi / 2)
+        assert nav._decide(to_goal, False, {}, 0.0) == (Action.TURN_RIGHT, "face_goal")
+        nav.pose = (x, y, h)
+        assert nav._decide(to_goal, False, {}, 0.0)[1] == "goal_node"
+        nav.pose = (x, y, h + math.pi / 2)  # the action head turned it away from the node's view
+        modes[face_once] = nav._decide(to_goal, False, {}, 0.0)[1]
+    assert modes == {False: "face_goal", True: "goal_node"}
+
+
 def test_goal_not_in_video_for_a_goal_of_another_scene(place_model, two_room_data, other_house):
     from nolo.navigation import HierarchicalNavigator
 

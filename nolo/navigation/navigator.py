@@ -229,6 +229,16 @@ class NavigatorConfig:
     """P(at least 3 steps free ahead) at which a turning robot goes forward again."""
     free_refused: float = 0.8
     """P(the next forward move is refused) at which the robot turns instead of trying it."""
+    free_unstick: bool = True
+    """After a blocked move off the map (`free_space`), turn one way until the view has room
+    ahead (`free_open`, at most half a turn), then step, instead of one random turn and a step
+    (which bumped into the same wall again and again). Measured: collisions 19.8 -> 12.3 per
+    episode, 80 -> 86 of the apartments' 3 x 45 random starts (docs/results.md)."""
+    face_once: bool = True
+    """At a goal node, turn to face its view once; then the action head steers for the rest of
+    the visit (`goal_visit_steps`) without being turned back to the node's heading (the two
+    undid each other's turns until the node was given up). Measured level alone: 86 -> 88 of
+    3 x 45 random starts with `free_unstick` (docs/results.md)."""
 
 
 OBJECT_SCALES = (1.4, 1.2, 1.0, 0.85, 0.7, 0.55, 0.45, 0.35, 0.28)
@@ -660,6 +670,8 @@ class HierarchicalNavigator:
         self.last_frame, self.last_features = None, None
         self.disagree = 0
         self.detour = 0
+        self.unstick_turns, self.unstick_dir = 0, int(Action.TURN_LEFT)
+        self.faced_node = -1  # the goal node whose view the robot last turned to face
         self.blocked_on_map = 0
         self.last_mode = None
         self.at_goal_steps = 0
@@ -981,7 +993,7 @@ class HierarchicalNavigator:
             self.arriving -= 1
             return int(Action.MOVE_FORWARD), "arrive"
         if self.escape == 0 and len(self.recent) >= cfg.stall_window and math.dist(self.recent[0], self.recent[-1]) < cfg.stall_distance:
-            self.escape = cfg.escape_steps
+            self.escape, self.unstick_turns = cfg.escape_steps, 0
             self.recent.clear()
             self.pose, self.look_around, self.detour = None, 12, 0  # placed again from fresh views after the escape
         if self.escape > 0:
@@ -999,6 +1011,12 @@ class HierarchicalNavigator:
                     return int(Action.TURN_RIGHT if off > 0 else Action.TURN_LEFT), "approach"
                 return int(Action.MOVE_FORWARD), "approach"
             return int(to_goal.action_logits.argmax()), "approach"
+        if self.unstick_turns > 0:  # `free_unstick`: turning after a blocked move until the view has room
+            if float(self.free[2:].sum()) >= cfg.free_open:
+                self.unstick_turns = 0
+                return int(Action.MOVE_FORWARD), "unstick"
+            self.unstick_turns -= 1
+            return self.unstick_dir if self.unstick_turns > 0 else int(Action.MOVE_FORWARD), "unstick"
         if self.detour:  # after a blocked move: a turn, then a step the new way
             self.detour -= 1
             return int(Action.MOVE_FORWARD), "unstick"
@@ -1011,6 +1029,10 @@ class HierarchicalNavigator:
                     self.pose, self.blocked_on_map = None, 0
                     self.look_around = 12  # relocalise while exploring, not by turning on the spot
             if not (on_map and cfg.plan_around and self.pose is not None):
+                if cfg.free_unstick and self.free is not None:
+                    self.unstick_dir = self._random_turn()
+                    self.unstick_turns = self.turns_per_circle // 2
+                    return self.unstick_dir, "unstick"
                 self.detour = 1
                 return self._random_turn(), "unstick"
         if self.pose is None or not self.goal_in_video or self.cost is None:
@@ -1035,8 +1057,9 @@ class HierarchicalNavigator:
                 self._replan()
                 return self._explore(blocked), "give_up"
             dh = float(wrap(goal_h - self.pose[2]))
-            if abs(dh) > self.turn / 2:
+            if abs(dh) > self.turn / 2 and not (cfg.face_once and self.faced_node == node):
                 return int(Action.TURN_LEFT if dh > 0 else Action.TURN_RIGHT), "face_goal"
+            self.faced_node = node
             if dist > 0.5:
                 return self._steer(g.poses[node, :2]), "goal_node"
             return int(to_goal.action_logits.argmax()), "goal_node"
