@@ -289,6 +289,21 @@ def test_oracle_localisation_carries_the_true_pose_into_the_map_frame():
     assert probe.map_pose((2.0, 3.0, 1.0), node_truth, node_map, 0.25, near_only=True) is None  # 57 degrees off
 
 
+def test_oracle_localisation_holds_its_node_while_it_stays_nearly_nearest():
+    import numpy as np
+
+    probe = load_probe("oracle_localisation.py")
+    # two passes of the walk 0.1 m and half a radian apart, and a node 3 m away
+    node_truth = np.array([[0.0, 0.0, 0.0], [0.1, 0.0, 0.5], [3.0, 0.0, 0.0]])
+    between = (0.05, 0.0, 0.3)
+    assert probe.nearest_node(between, node_truth) == 1  # nearer by heading
+    assert probe.nearest_node(between, node_truth, previous=0) == 0  # held: within HOLD_METRES
+    assert probe.nearest_node((3.0, 0.0, 0.0), node_truth, previous=0) == 2  # moved on
+    node_map = np.array([[0.0, 0.0, 0.0], [5.0, 5.0, 0.5], [12.0, 0.0, 0.0]])
+    held = probe.map_pose(between, node_truth, node_map, 0.25, near_only=False, node=0)
+    assert np.allclose(held, (0.2, 0.0, 0.3))  # through node 0, not the drifted pass at (5, 5)
+
+
 def test_oracle_localisation_refuses_a_missing_place_model_in_one_line(tmp_path):
     out = run_script("oracle_localisation.py", tmp_path / "none.safetensors", tmp_path)
     assert_one_line_error(out, "place model not found")

@@ -59,7 +59,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--dump", default=None, metavar="FILE.jsonl",
                     help="write one line per step: the truth (inside the success region, distance, visible pixels) "
                          "beside the navigator's goal signals (p_stop, p_near, goal_cos), "
-                         "whether the last move was refused (blocked), the action taken, and the goal object's match "
+                         "whether the last move was refused (blocked), the action taken, whether the pose estimate was "
+                         "right (localised: null when not placed), and the goal object's match "
                          "in the view (object_scale, object_ncc, object_x) where approach_servo looked")
     ap.add_argument("--set", nargs="*", default=[], metavar="KEY=VALUE",
                     help="navigator options (NavigatorConfig fields), e.g. goal_match=features view_match=blend")
@@ -124,6 +125,7 @@ def main(argv: list[str] | None = None) -> int:
                 a = nav.act(obs.frame)
                 steps += 1
                 est = nav.trace[-1]["pose"]
+                right = None  # this step's estimate: None (not placed), True (within 1 m, 45 deg), False
                 if est is not None:
                     placed += 1
                     # the node the estimate puts the robot at, and where that node's frame truly was
@@ -131,7 +133,8 @@ def main(argv: list[str] | None = None) -> int:
                     nx, nz, nh = scene.poses[g.frames[node]]
                     heading = nh + (est[2] - g.poses[node, 2])  # the estimate's heading relative to the node's
                     dh = abs((heading - obs.pose.heading + math.pi) % (2 * math.pi) - math.pi)
-                    localised += math.hypot(nx - obs.pose.x, nz - obs.pose.z) <= 1.0 and dh <= math.radians(45)
+                    right = bool(math.hypot(nx - obs.pose.x, nz - obs.pose.z) <= 1.0 and dh <= math.radians(45))
+                    localised += right
                 inside = sim.is_success(obs, ep.object_id)
                 entered |= inside
                 if dump:
@@ -140,7 +143,7 @@ def main(argv: list[str] | None = None) -> int:
                         episode=ep.episode_id, step=steps - 1, inside=bool(inside), mode=t["mode"],
                         distance=round(float(obs.distances[ep.object_id]), 3),
                         visible=int(obs.visible_pixels[ep.object_id]), p_stop=t["p_stop"], p_near=t["p_near"],
-                        goal_cos=t["goal_cos"], blocked=bool(t["blocked"]), action=int(a),
+                        goal_cos=t["goal_cos"], blocked=bool(t["blocked"]), action=int(a), localised=right,
                         **{k: t[k] for k in ("object_scale", "object_ncc", "object_x") if k in t})) + "\n")
                 if a == 3:
                     stopped_in, stopped_out = inside, not inside

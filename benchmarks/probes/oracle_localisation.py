@@ -7,8 +7,9 @@
 Runs NOLO-H's episodes (the same as `nolo eval --split S --protocol P --max-episodes N`, the
 paper's success rule) with its pose estimate replaced, every step, by the simulator's pose
 carried into the map's frame through the context node whose frame was truly taken nearest
-(position, and heading at 0.3 m a radian): exact where the walk went, off by the map's local
-drift elsewhere. Everything else (the map, goal nodes, planning, the controller, STOP) is the
+(position, and heading at 0.3 m a radian; kept while it stays within 0.5 m of the nearest, so
+that the pose does not jump between drifted passes as the robot turns): exact where the walk
+went, off by the map's local drift elsewhere. Everything else (the map, goal nodes, planning, the controller, STOP) is the
 navigator's own, so the gap to `--pose own` is what localisation costs, and what is left
 below 100 % is what the rest costs.
 
@@ -35,14 +36,34 @@ HEADING_METRES = 0.3
 """Metres a radian of heading difference counts as when the nearest node is chosen."""
 
 
-def map_pose(truth, node_truth: np.ndarray, node_map: np.ndarray, step: float, near_only: bool):
-    """The true pose (x, z, heading) in the map's frame through the node truly nearest it, or
-    None when ``near_only`` and no node lies within 1 m and 45 degrees."""
+HOLD_METRES = 0.5
+"""The node the true pose was carried through last step is kept while it is at most this much
+farther (position plus heading) than the nearest: where two passes of the walk, drifted apart
+in the map, are equally near, the nearest flips as the robot turns, and each flip would move
+the pose on the map by the drift between them."""
+
+
+def nearest_node(truth, node_truth: np.ndarray, previous: int | None = None) -> int:
+    """The node truly nearest the pose (x, z, heading) by position and heading, or ``previous``
+    while it is within `HOLD_METRES` of that."""
     x, z, h = truth
-    dist = np.hypot(node_truth[:, 0] - x, node_truth[:, 1] - z)
-    dang = np.abs(np.angle(np.exp(1j * (node_truth[:, 2] - h))))
-    k = int(np.argmin(dist + HEADING_METRES * dang))
-    if near_only and not (dist[k] <= 1.0 and dang[k] <= math.radians(45)):
+    cost = np.hypot(node_truth[:, 0] - x, node_truth[:, 1] - z)
+    cost = cost + HEADING_METRES * np.abs(np.angle(np.exp(1j * (node_truth[:, 2] - h))))
+    k = int(np.argmin(cost))
+    if previous is not None and cost[previous] <= cost[k] + HOLD_METRES:
+        return int(previous)
+    return k
+
+
+def map_pose(truth, node_truth: np.ndarray, node_map: np.ndarray, step: float, near_only: bool,
+             node: int | None = None):
+    """The true pose (x, z, heading) in the map's frame through ``node`` (by default the node
+    truly nearest it), or None when ``near_only`` and that node is not within 1 m and 45 degrees."""
+    x, z, h = truth
+    k = nearest_node(truth, node_truth) if node is None else int(node)
+    dist = math.hypot(node_truth[k, 0] - x, node_truth[k, 1] - z)
+    dang = abs(math.remainder(float(node_truth[k, 2] - h), 2 * math.pi))
+    if near_only and not (dist <= 1.0 and dang <= math.radians(45)):
         return None
     xk, zk, hk = node_truth[k]
     dx, dy = x - xk, -(z - zk)  # world (x, z) with heading measured from +x toward -z
@@ -104,12 +125,14 @@ def main(argv: list[str] | None = None) -> int:
 
         truth = None  # (x, z, heading) of the simulator, set before every act()
         node_truth = None
+        node = None  # the node the true pose is carried through (`nearest_node`)
 
         def _track(self, best, margin):
             super()._track(best, margin)
             if args.pose != "own":
-                step = self.sim_step
-                self.pose = map_pose(self.truth, self.node_truth, self.map["graph"].poses, step, args.pose == "truth-near")
+                self.node = nearest_node(self.truth, self.node_truth, self.node)
+                self.pose = map_pose(self.truth, self.node_truth, self.map["graph"].poses, self.sim_step,
+                                     args.pose == "truth-near", node=self.node)
 
     try:
         nav = TruthPlaced(args.place_model, seed=args.seed, stop_threshold=1.0, feature_cache=args.feature_cache, **overrides)
@@ -131,6 +154,7 @@ def main(argv: list[str] | None = None) -> int:
             goal = np.asarray(iio.imread(ep.goal_image))[..., :3]
             nav.reset(frames, goal, labels.actions, seed=episode_seed(ep.episode_id, args.seed), context_static=labels.static)
             nav.node_truth = np.asarray(scene.poses)[nav.map["graph"].frames]
+            nav.node = None
             obs = sim.reset(Pose(*ep.start))
             success, modes, steps = False, {}, 0
             while steps < args.max_steps:
