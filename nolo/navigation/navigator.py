@@ -797,22 +797,26 @@ class HierarchicalNavigator:
         """The collector's walk by the free-space head: forward while the view has room, and
         after a refused move (or before one the head foresees) turn one way until it has."""
         cfg = self.cfg
-        refused, open_ = float(self.free[0]), float(self.free[2:].sum())
         if self.explore_turns > 0:
-            if open_ >= cfg.free_open:
+            if self._room_ahead():
                 self.explore_turns = 0
                 return int(Action.MOVE_FORWARD)
             self.explore_turns -= 1
             if self.explore_turns == 0:  # a whole turn and nothing open: forward, whatever the head says
                 self.trust_forward = True
             return self.explore_dir
-        if blocked or (refused >= cfg.free_refused and not self.trust_forward):
+        if blocked or (float(self.free[0]) >= cfg.free_refused and not self.trust_forward):
             self.trust_forward = False
             self.explore_turns = self.turns_per_circle - 1
             if self.rng.random() < 0.3:
                 self.explore_dir = int(Action.TURN_RIGHT if self.explore_dir == Action.TURN_LEFT else Action.TURN_LEFT)
             return self.explore_dir
         return int(Action.MOVE_FORWARD)
+
+    def _room_ahead(self) -> bool:
+        """The free-space head's call that a turning robot may go forward: P(at least 3 steps
+        free) >= `free_open` (where the explore and unstick turns stop)."""
+        return float(self.free[2:].sum()) >= self.cfg.free_open
 
     def spawn(self) -> HierarchicalNavigator:
         """Another navigator for one more episode at a time (`act_together`): it shares this
@@ -1012,7 +1016,7 @@ class HierarchicalNavigator:
                 return int(Action.MOVE_FORWARD), "approach"
             return int(to_goal.action_logits.argmax()), "approach"
         if self.unstick_turns > 0:  # `free_unstick`: turning after a blocked move until the view has room
-            if float(self.free[2:].sum()) >= cfg.free_open:
+            if self._room_ahead():
                 self.unstick_turns = 0
                 return int(Action.MOVE_FORWARD), "unstick"
             self.unstick_turns -= 1
