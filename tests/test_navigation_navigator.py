@@ -287,6 +287,35 @@ def test_face_once_lets_the_action_head_steer_at_a_goal_node(place_model, two_ro
     assert modes == {False: "face_goal", True: "goal_node"}
 
 
+def test_a_stall_while_following_the_map_makes_the_waypoints_place_dearer(place_model, two_room_data):
+    """trap_cost: when the progress check fires while the map was followed, the nodes around the
+    waypoint steered for cost more, and the plan is made again with them."""
+    import math
+
+    from nolo.navigation import HierarchicalNavigator
+
+    scene = Dataset(two_room_data).scenes()[0]
+    frames, labels = scene.frames(), scene.labels("ground_truth")
+    nav = HierarchicalNavigator(place_model[0], trap_cost=8.0, stall_window=4, approach_threshold=2.0)
+    nav.reset(frames, scene.goal_image(scene.goals[0]), labels.actions, context_static=labels.static, seed=0)
+    nav.act(frames[0])
+    to_goal = _goal_signals(nav, frames[0])
+    g, nav.goal_in_video = nav.map["graph"], True
+    far = int(np.argmax(np.where(np.isfinite(nav.cost), nav.cost, -1)))  # the node farthest from the goal
+    x, y, h = (float(v) for v in g.poses[far])
+    nav.pose, nav.last_mode = (x, y, h), "navigate"
+    assert nav._decide(to_goal, False, {}, 0.0)[1] in ("navigate", "face_goal", "goal_node")
+    nav.last_mode = "navigate"
+    wp, before = nav.last_waypoint, nav.cost.copy()
+    assert wp >= 0 and not nav.trap.any()
+    nav.recent.extend([(0.0, 0.0)] * 4)  # no progress over the window
+    assert nav._decide(to_goal, False, {}, 0.0)[1] == "escape"
+    near = g.tree.query_ball_point(g.poses[wp, :2], nav.cfg.trap_radius)
+    assert nav.trap[wp] == 8.0 and set(np.flatnonzero(nav.trap)) == set(near)
+    assert nav.cost[wp] > before[wp] and np.all(nav.cost[np.isfinite(before)] >= before[np.isfinite(before)] - 1e-9)
+    assert math.isfinite(nav.cost[far])
+
+
 def test_goal_not_in_video_for_a_goal_of_another_scene(place_model, two_room_data, other_house):
     from nolo.navigation import HierarchicalNavigator
 

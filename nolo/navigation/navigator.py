@@ -234,6 +234,16 @@ class NavigatorConfig:
     ahead (`free_open`, at most half a turn), then step, instead of one random turn and a step
     (which bumped into the same wall again and again). Measured: collisions 19.8 -> 12.3 per
     episode, 80 -> 86 of the apartments' 3 x 45 random starts (docs/results.md)."""
+    trap_cost: float = 0.0
+    """Each time the progress check fires while the map was being followed, going through the
+    nodes within `trap_radius` steps of the waypoint steered for costs this many steps more
+    (the plan is made again): the way back after an escape leads less often into the trap the
+    robot escaped from (a wall between it and a waypoint, a doorway it misses). 0: off (the
+    default). Measured at 8: with the true pose 35 -> 38 of 45 random starts; with its own
+    pose level, 88 -> 89 of 3 x 45 random starts and 59 -> 56 of 3 x 36 unseen-layout ones
+    (docs/results.md)."""
+    trap_radius: float = 2.0
+    """Steps around the waypoint whose nodes `trap_cost` makes dearer."""
     face_once: bool = True
     """At a goal node, turn to face its view once; then the action head steers for the rest of
     the visit (`goal_visit_steps`) without being turned back to the node's heading (the two
@@ -648,6 +658,8 @@ class HierarchicalNavigator:
         self.goal_in_video = bool(self.goal_present >= self.cfg.goal_absent)
         self.rng = np.random.default_rng(self.seed if seed is None else [self.seed, int(seed)])
         self.given_up: set[int] = set()
+        self.trap = None if self.map["graph"] is None else np.zeros(self.map["graph"].n)  # `trap_cost` per node
+        self.last_waypoint = -1
         if self.local is not None:  # without a video it runs as the paper's NOLO-C: no context
             self.local.use_context = context_frames is not None
             goal = load_image(goal_image)
@@ -713,7 +725,8 @@ class HierarchicalNavigator:
         # steps, at most -log(1e-6) (never negative: the next best nodes' scores can all be tiny)
         top = float(conf.max())
         start = 4.0 * np.log(top / np.maximum(conf, 1e-6 * top)) if top > 0 else np.zeros(len(conf))
-        self.cost, self.pred = self.map["graph"].plan(self.active_goals, start)
+        trap = self.trap if getattr(self, "trap", None) is not None and self.trap.any() else None
+        self.cost, self.pred = self.map["graph"].plan(self.active_goals, start, node_cost=trap)
 
     # ------------------------------------------------------------------ acting
     def _blocked(self, frame: np.ndarray) -> bool:
@@ -999,6 +1012,11 @@ class HierarchicalNavigator:
         if self.escape == 0 and len(self.recent) >= cfg.stall_window and math.dist(self.recent[0], self.recent[-1]) < cfg.stall_distance:
             self.escape, self.unstick_turns = cfg.escape_steps, 0
             self.recent.clear()
+            if cfg.trap_cost > 0 and self.last_mode == "navigate" and self.last_waypoint >= 0:
+                g = self.map["graph"]
+                near = g.tree.query_ball_point(g.poses[self.last_waypoint, :2], cfg.trap_radius)
+                self.trap[np.asarray(near, dtype=np.int64)] += cfg.trap_cost
+                self._replan()
             self.pose, self.look_around, self.detour = None, 12, 0  # placed again from fresh views after the escape
         if self.escape > 0:
             self.escape -= 1
@@ -1069,7 +1087,7 @@ class HierarchicalNavigator:
             return int(to_goal.action_logits.argmax()), "goal_node"
         self.at_goal_steps = 0
         wp = g.waypoint(node, self.pred, cfg.lookahead)
-        step["waypoint"] = int(wp)
+        step["waypoint"] = self.last_waypoint = int(wp)
         return self._steer(g.poses[wp, :2]), "navigate"
 
     def _follow_node(self) -> tuple[int, float]:
