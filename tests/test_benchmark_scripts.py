@@ -309,6 +309,13 @@ def test_oracle_localisation_refuses_a_missing_place_model_in_one_line(tmp_path)
     assert_one_line_error(out, "place model not found")
 
 
+def test_oracle_localisation_trace_needs_a_json_file_in_one_line(tmp_path):
+    model = tmp_path / "place.safetensors"
+    model.write_bytes(b"")  # only its existence is checked before --trace
+    out = run_script("oracle_localisation.py", model, tmp_path, "--trace")
+    assert_one_line_error(out, "--trace needs --json FILE")
+
+
 def test_heading_cues_score_the_heading_each_cue_ranks_first():
     probe = load_probe("heading_cues.py")
     cues = {c: 0.0 for c in probe.CUES}

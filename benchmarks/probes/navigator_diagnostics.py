@@ -60,7 +60,8 @@ def main(argv: list[str] | None = None) -> int:
                     help="write one line per step: the truth (inside the success region, distance, visible pixels) "
                          "beside the navigator's goal signals (p_stop, p_near, goal_cos), "
                          "whether the last move was refused (blocked), the action taken, whether the pose estimate was "
-                         "right (localised: null when not placed), and the goal object's match "
+                         "right (localised: null when not placed), whether the particles' best pose was right "
+                         "(particles_right, placed or not) and their margin, and the goal object's match "
                          "in the view (object_scale, object_ncc, object_x) where approach_servo looked")
     ap.add_argument("--set", nargs="*", default=[], metavar="KEY=VALUE",
                     help="navigator options (NavigatorConfig fields), e.g. goal_match=features view_match=blend")
@@ -125,6 +126,12 @@ def main(argv: list[str] | None = None) -> int:
                 a = nav.act(obs.frame)
                 steps += 1
                 est = nav.trace[-1]["pose"]
+                # the particles' best pose, placed or not: is it right, and how sure are they
+                best, margin = nav.localiser.estimate()
+                bnode = int(g.nearest(best[:2])[0])
+                bx, bz, bh = scene.poses[g.frames[bnode]]
+                bdh = abs(((bh + best[2] - g.poses[bnode, 2]) - obs.pose.heading + math.pi) % (2 * math.pi) - math.pi)
+                particles_right = bool(math.hypot(bx - obs.pose.x, bz - obs.pose.z) <= 1.0 and bdh <= math.radians(45))
                 right = None  # this step's estimate: None (not placed), True (within 1 m, 45 deg), False
                 if est is not None:
                     placed += 1
@@ -144,6 +151,7 @@ def main(argv: list[str] | None = None) -> int:
                         distance=round(float(obs.distances[ep.object_id]), 3),
                         visible=int(obs.visible_pixels[ep.object_id]), p_stop=t["p_stop"], p_near=t["p_near"],
                         goal_cos=t["goal_cos"], blocked=bool(t["blocked"]), action=int(a), localised=right,
+                        particles_right=particles_right, particles_margin=round(min(float(margin), 99.0), 2),
                         **{k: t[k] for k in ("object_scale", "object_ncc", "object_x") if k in t})) + "\n")
                 if a == 3:
                     stopped_in, stopped_out = inside, not inside

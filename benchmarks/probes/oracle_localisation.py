@@ -2,7 +2,7 @@
 
     .venv/bin/python benchmarks/probes/oracle_localisation.py PLACE_MODEL DATASET
         [--split unseen_room] [--protocol random] [--max-episodes 3] [--pose truth]
-        [--max-steps 500] [--seed 0] [--feature-cache DIR] [--set plan_around=false ...] [--json out.jsonl]
+        [--max-steps 500] [--seed 0] [--feature-cache DIR] [--set plan_around=false ...] [--json out.jsonl [--trace]]
 
 Runs NOLO-H's episodes (the same as `nolo eval --split S --protocol P --max-episodes N`, the
 paper's success rule) with its pose estimate replaced, every step, by the simulator's pose
@@ -19,7 +19,7 @@ below 100 % is what the rest costs.
     --pose own         the navigator's own localisation (as `nolo eval`)
 
 Prints SR and the share of each navigator mode over the steps; `--json` keeps one record per
-episode.
+episode, and with `--trace` its steps too (what the escapes came after, where the robot stood).
 """
 
 from __future__ import annotations
@@ -88,6 +88,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--feature-cache", default=None, help="the navigator's feature cache folder")
     ap.add_argument("--set", nargs="*", default=[], metavar="KEY=VALUE", help="navigator options")
     ap.add_argument("--json", default=None, metavar="FILE", help="one record per episode (JSON lines)")
+    ap.add_argument("--trace", action="store_true",
+                    help="with --json: each record also keeps its steps (mode, action, refused move, true pose, "
+                         "the map node followed and the waypoint) and the goal nodes")
     args = ap.parse_args(argv)
     if not Path(args.place_model).is_file():
         ap.error(f"place model not found: {args.place_model}")
@@ -95,6 +98,8 @@ def main(argv: list[str] | None = None) -> int:
         ap.error("--max-episodes and --max-steps must be >= 1")
     if args.json is not None and (Path(args.json).exists() or not Path(args.json).resolve().parent.is_dir()):
         ap.error(f"--json {args.json}: exists already, or its folder does not")
+    if args.trace and args.json is None:
+        ap.error("--trace needs --json FILE")
     overrides = {}
     for kv in args.set:
         k, eq, v = kv.partition("=")
@@ -156,13 +161,18 @@ def main(argv: list[str] | None = None) -> int:
             nav.node_truth = np.asarray(scene.poses)[nav.map["graph"].frames]
             nav.node = None
             obs = sim.reset(Pose(*ep.start))
-            success, modes, steps = False, {}, 0
+            success, modes, steps, trace = False, {}, 0, []
             while steps < args.max_steps:
                 steps += 1
                 nav.truth = tuple(obs.pose)
                 a = nav.act(obs.frame)
                 m = nav.trace[-1]["mode"]
                 modes[m] = modes.get(m, 0) + 1
+                if args.trace:
+                    t = nav.trace[-1]
+                    trace.append({"mode": m, "action": int(a), "blocked": bool(t["blocked"]),
+                                  "truth": [round(float(v), 3) for v in obs.pose],
+                                  "node": t.get("map_node"), "waypoint": t.get("waypoint")})
                 if a == 3:
                     break
                 obs = sim.step(a)
@@ -172,6 +182,8 @@ def main(argv: list[str] | None = None) -> int:
             rec = {"episode_id": ep.episode_id, "success": success, "steps": steps, "modes": modes,
                    # how far the start was from the walk: the map knows nothing off it
                    "start_to_walk_m": round(float(np.hypot(*(walk[:, :2] - np.asarray(ep.start[:2])).T).min()), 2)}
+            if args.trace:
+                rec.update(goal_nodes=[int(n) for n in nav.goal_nodes], trace=trace)
             records.append(rec)
             for k, v in modes.items():
                 modes_all[k] = modes_all.get(k, 0) + v
