@@ -210,7 +210,9 @@ class NavigatorConfig:
     image reaches this and the goal's middle is found, even when the place model does not put
     the goal near (above 1, the default: never)."""
     goal_visit_steps: int = 6
-    """Steps spent at a goal node without recognising the goal before it is given up for the next."""
+    """Steps spent at a goal node without recognising the goal before it is given up for the next.
+    Measured at 12 / 20: 90 / 91 of 3 x 45 random starts against 88, 60 / 61 of 3 x 36 layout
+    starts against 59 (docs/results.md)."""
     stall_window: int = 24
     """Progress check: over this many steps the robot's own moves must take it ..."""
     stall_distance: float = 2.0
