@@ -43,6 +43,16 @@ def _map_frame(origin):
     return to_map
 
 
+def _pose_right(pose, graph, frame_poses, truth) -> bool:
+    """Does a map pose put the robot at a node whose frame was truly taken within 1 m and 45
+    degrees of ``truth`` (heading taken relative to the node's)?"""
+    node = int(graph.nearest(pose[:2])[0])
+    nx, nz, nh = frame_poses[graph.frames[node]]
+    heading = nh + (pose[2] - graph.poses[node, 2])
+    dh = abs((heading - truth.heading + math.pi) % (2 * math.pi) - math.pi)
+    return bool(math.hypot(nx - truth.x, nz - truth.z) <= 1.0 and dh <= math.radians(45))
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("place_model")
@@ -126,22 +136,11 @@ def main(argv: list[str] | None = None) -> int:
                 a = nav.act(obs.frame)
                 steps += 1
                 est = nav.trace[-1]["pose"]
-                # the particles' best pose, placed or not: is it right, and how sure are they
-                best, margin = nav.localiser.estimate()
-                bnode = int(g.nearest(best[:2])[0])
-                bx, bz, bh = scene.poses[g.frames[bnode]]
-                bdh = abs(((bh + best[2] - g.poses[bnode, 2]) - obs.pose.heading + math.pi) % (2 * math.pi) - math.pi)
-                particles_right = bool(math.hypot(bx - obs.pose.x, bz - obs.pose.z) <= 1.0 and bdh <= math.radians(45))
-                right = None  # this step's estimate: None (not placed), True (within 1 m, 45 deg), False
-                if est is not None:
-                    placed += 1
-                    # the node the estimate puts the robot at, and where that node's frame truly was
-                    node = int(g.nearest(est[:2])[0])
-                    nx, nz, nh = scene.poses[g.frames[node]]
-                    heading = nh + (est[2] - g.poses[node, 2])  # the estimate's heading relative to the node's
-                    dh = abs((heading - obs.pose.heading + math.pi) % (2 * math.pi) - math.pi)
-                    right = bool(math.hypot(nx - obs.pose.x, nz - obs.pose.z) <= 1.0 and dh <= math.radians(45))
-                    localised += right
+                right = None if est is None else _pose_right(est, g, scene.poses, obs.pose)
+                placed += est is not None
+                localised += bool(right)
+                best, margin = nav.localiser.estimate()  # the particles' best pose, placed or not
+                particles_right = _pose_right(best, g, scene.poses, obs.pose)
                 inside = sim.is_success(obs, ep.object_id)
                 entered |= inside
                 if dump:

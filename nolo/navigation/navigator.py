@@ -727,7 +727,7 @@ class HierarchicalNavigator:
         # steps, at most -log(1e-6) (never negative: the next best nodes' scores can all be tiny)
         top = float(conf.max())
         start = 4.0 * np.log(top / np.maximum(conf, 1e-6 * top)) if top > 0 else np.zeros(len(conf))
-        trap = self.trap if getattr(self, "trap", None) is not None and self.trap.any() else None
+        trap = self.trap if self.trap is not None and self.trap.any() else None
         self.cost, self.pred = self.map["graph"].plan(self.active_goals, start, node_cost=trap)
 
     # ------------------------------------------------------------------ acting
