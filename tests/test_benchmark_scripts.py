@@ -290,6 +290,8 @@ def test_oracle_localisation_carries_the_true_pose_into_the_map_frame():
 
 
 def test_oracle_localisation_holds_its_node_while_it_stays_nearly_nearest():
+    import math
+
     import numpy as np
 
     probe = load_probe("oracle_localisation.py")
@@ -299,6 +301,10 @@ def test_oracle_localisation_holds_its_node_while_it_stays_nearly_nearest():
     assert probe.nearest_node(between, node_truth) == 1  # nearer by heading
     assert probe.nearest_node(between, node_truth, previous=0) == 0  # held: within HOLD_METRES
     assert probe.nearest_node((3.0, 0.0, 0.0), node_truth, previous=0) == 2  # moved on
+    # a pass the other way 0.1 m away: the robot turns round on the spot, and keeps its node
+    opposite = np.array([[0.0, 0.0, 0.0], [0.1, 0.0, math.pi]])
+    assert probe.nearest_node((0.05, 0.0, 3.0), opposite) == 1
+    assert probe.nearest_node((0.05, 0.0, 3.0), opposite, previous=0) == 0  # only positions decide
     node_map = np.array([[0.0, 0.0, 0.0], [5.0, 5.0, 0.5], [12.0, 0.0, 0.0]])
     held = probe.map_pose(between, node_truth, node_map, 0.25, near_only=False, node=0)
     assert np.allclose(held, (0.2, 0.0, 0.3))  # through node 0, not the drifted pass at (5, 5)

@@ -53,6 +53,14 @@ def _pose_right(pose, graph, frame_poses, truth) -> bool:
     return bool(math.hypot(nx - truth.x, nz - truth.z) <= 1.0 and dh <= math.radians(45))
 
 
+def _node_near(graph, frame_poses, truth) -> bool:
+    """Was some node's frame truly taken within 1 m and 45 degrees of ``truth``: could any
+    pose on the map be right here?"""
+    p = frame_poses[graph.frames]
+    dh = np.abs((p[:, 2] - truth.heading + math.pi) % (2 * math.pi) - math.pi)
+    return bool(((np.hypot(p[:, 0] - truth.x, p[:, 1] - truth.z) <= 1.0) & (dh <= math.radians(45))).any())
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("place_model")
@@ -71,7 +79,9 @@ def main(argv: list[str] | None = None) -> int:
                          "beside the navigator's goal signals (p_stop, p_near, goal_cos), "
                          "whether the last move was refused (blocked), the action taken, whether the pose estimate was "
                          "right (localised: null when not placed), whether the particles' best pose was right "
-                         "(particles_right, placed or not) and their margin, and the goal object's match "
+                         "(particles_right, placed or not) and their margin, whether any node could be right there "
+                         "(reachable: a context frame truly taken within 1 m and 45 degrees), the view's best match "
+                         "(view_match) and the estimate's margin, and the goal object's match "
                          "in the view (object_scale, object_ncc, object_x) where approach_servo looked")
     ap.add_argument("--set", nargs="*", default=[], metavar="KEY=VALUE",
                     help="navigator options (NavigatorConfig fields), e.g. goal_match=features view_match=blend")
@@ -141,6 +151,7 @@ def main(argv: list[str] | None = None) -> int:
                 localised += bool(right)
                 best, margin = nav.localiser.estimate()  # the particles' best pose, placed or not
                 particles_right = _pose_right(best, g, scene.poses, obs.pose)
+                reachable = _node_near(g, scene.poses, obs.pose) if dump else None
                 inside = sim.is_success(obs, ep.object_id)
                 entered |= inside
                 if dump:
@@ -151,6 +162,7 @@ def main(argv: list[str] | None = None) -> int:
                         visible=int(obs.visible_pixels[ep.object_id]), p_stop=t["p_stop"], p_near=t["p_near"],
                         goal_cos=t["goal_cos"], blocked=bool(t["blocked"]), action=int(a), localised=right,
                         particles_right=particles_right, particles_margin=round(min(float(margin), 99.0), 2),
+                        reachable=reachable, view_match=t["view_match"], margin=t["margin"],
                         **{k: t[k] for k in ("object_scale", "object_ncc", "object_x") if k in t})) + "\n")
                 if a == 3:
                     stopped_in, stopped_out = inside, not inside

@@ -7,8 +7,8 @@
 Runs NOLO-H's episodes (the same as `nolo eval --split S --protocol P --max-episodes N`, the
 paper's success rule) with its pose estimate replaced, every step, by the simulator's pose
 carried into the map's frame through the context node whose frame was truly taken nearest
-(position, and heading at 0.3 m a radian; kept while it stays within 0.5 m of the nearest, so
-that the pose does not jump between drifted passes as the robot turns): exact where the walk
+(position, and heading at 0.3 m a radian; kept while its position stays within 0.5 m of the
+nearest's, so that the pose does not jump between drifted passes as the robot moves or turns): exact where the walk
 went, off by the map's local drift elsewhere. Everything else (the map, goal nodes, planning, the controller, STOP) is the
 navigator's own, so the gap to `--pose own` is what localisation costs, and what is left
 below 100 % is what the rest costs.
@@ -45,12 +45,14 @@ the pose on the map by the drift between them."""
 
 def nearest_node(truth, node_truth: np.ndarray, previous: int | None = None) -> int:
     """The node truly nearest the pose (x, z, heading) by position and heading, or ``previous``
-    while it is within `HOLD_METRES` of that."""
+    while its position is at most `HOLD_METRES` farther than the nearest node's. Only the
+    positions decide whether the node is kept: turning on the spot never changes it (the
+    pose's heading is carried through the node's own heading either way)."""
     x, z, h = truth
-    cost = np.hypot(node_truth[:, 0] - x, node_truth[:, 1] - z)
-    cost = cost + HEADING_METRES * np.abs(np.angle(np.exp(1j * (node_truth[:, 2] - h))))
+    metres = np.hypot(node_truth[:, 0] - x, node_truth[:, 1] - z)
+    cost = metres + HEADING_METRES * np.abs(np.angle(np.exp(1j * (node_truth[:, 2] - h))))
     k = int(np.argmin(cost))
-    if previous is not None and cost[previous] <= cost[k] + HOLD_METRES:
+    if previous is not None and metres[previous] <= metres.min() + HOLD_METRES:
         return int(previous)
     return k
 
