@@ -209,10 +209,13 @@ class NavigatorConfig:
     """With `approach_servo`, also approach (by the servo) wherever the view's cosine to the goal
     image reaches this and the goal's middle is found, even when the place model does not put
     the goal near (above 1, the default: never)."""
-    goal_visit_steps: int = 6
-    """Steps spent at a goal node without recognising the goal before it is given up for the next.
-    Measured at 12 / 20: 90 / 91 of 3 x 45 random starts against 88, 60 / 61 of 3 x 36 layout
-    starts against 59 (docs/results.md)."""
+    goal_visit_steps: int = 20
+    """Steps spent at a goal node without recognising the goal before it is given up for the next
+    (the action head steers toward the goal image meanwhile). At 20 against 6 (the default
+    before): 91 against 88 of 3 x 45 random starts, 61 / 59 of 3 x 36 unseen-layout starts,
+    113 / 111 of 3 x 45 trajectory starts, 50 / 49 of 3 x 45 under the Habitat rule, and 23 / 24
+    of 3 x 60 buildings starts: each by less than the seed spread (at 12: 90 and 60;
+    docs/results.md)."""
     stall_window: int = 24
     """Progress check: over this many steps the robot's own moves must take it ..."""
     stall_distance: float = 2.0
