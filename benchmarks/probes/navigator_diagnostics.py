@@ -53,10 +53,10 @@ def _pose_right(pose, graph, frame_poses, truth) -> bool:
     return bool(math.hypot(nx - truth.x, nz - truth.z) <= 1.0 and dh <= math.radians(45))
 
 
-def _node_near(graph, frame_poses, truth) -> bool:
-    """Was some node's frame truly taken within 1 m and 45 degrees of ``truth``: could any
-    pose on the map be right here?"""
-    p = frame_poses[graph.frames]
+def _node_near(node_poses, truth) -> bool:
+    """Was some node's frame (``node_poses``, (M, 3) true poses) taken within 1 m and 45 degrees
+    of ``truth``: could any pose on the map be right here?"""
+    p = node_poses
     dh = np.abs((p[:, 2] - truth.heading + math.pi) % (2 * math.pi) - math.pi)
     return bool(((np.hypot(p[:, 0] - truth.x, p[:, 1] - truth.z) <= 1.0) & (dh <= math.radians(45))).any())
 
@@ -138,6 +138,7 @@ def main(argv: list[str] | None = None) -> int:
             map_err = float(np.hypot(*(truth[:, :2] - g.poses[:, :2]).T).mean()) * 0.25
             col = scene.object_column(ep.object_id)
             goal_right = bool(region[g.frames[nav.goal_nodes[0]], col]) if len(nav.goal_nodes) else False
+            node_poses = scene.poses[g.frames]  # where each node's frame was truly taken
             obs = sim.reset(Pose(*ep.start))
             placed = localised = steps = 0
             entered = stopped_in = stopped_out = False
@@ -149,12 +150,12 @@ def main(argv: list[str] | None = None) -> int:
                 right = None if est is None else _pose_right(est, g, scene.poses, obs.pose)
                 placed += est is not None
                 localised += bool(right)
-                best, margin = nav.localiser.estimate()  # the particles' best pose, placed or not
-                particles_right = _pose_right(best, g, scene.poses, obs.pose)
-                reachable = _node_near(g, scene.poses, obs.pose) if dump else None
                 inside = sim.is_success(obs, ep.object_id)
                 entered |= inside
                 if dump:
+                    best, margin = nav.localiser.estimate()  # the particles' best pose, placed or not
+                    particles_right = _pose_right(best, g, scene.poses, obs.pose)
+                    reachable = _node_near(node_poses, obs.pose)
                     t = nav.trace[-1]
                     dump.write(json.dumps(dict(
                         episode=ep.episode_id, step=steps - 1, inside=bool(inside), mode=t["mode"],
