@@ -233,6 +233,23 @@ def test_map_error_refuses_bad_variants_in_one_line(tiny, tiny_place_model, args
     assert_one_line_error(out, message)
 
 
+def test_map_error_counts_the_joins_of_places_truly_far_apart():
+    import numpy as np
+
+    from nolo.navigation.graph import ContextGraph
+
+    probe = load_probe("map_error.py")
+    # a walk out and back along a corridor, mapped 0.25 m a step; the truth folds it back on itself
+    poses = np.array([[float(k if k < 20 else 39 - k), 0.0, 0.0] for k in range(40)])
+    truth = poses[:, :2] * 0.25
+    graph = ContextGraph(poses)  # the way back revisits the way out: far edges of true revisits
+    right = probe.wrong_joins(graph, truth)
+    assert right[0] == right[1] == 0 and right[2] == 0 < right[3]
+    graph.add_closures(np.array([[2, 37], [0, 30]]))  # a true revisit (the same spot) and a look-alike (2.25 m)
+    wrong = probe.wrong_joins(graph, truth)
+    assert list(wrong[:2]) == [1, 2] and wrong[2] == 1 and wrong[3] == right[3] + 1
+
+
 def test_camera_effects_refuses_a_negative_seed_offset_before_writing(tmp_path):
     script = BENCH.parent / "engines" / "camera_effects.py"
     out = subprocess.run([sys.executable, str(script), str(tmp_path / "out"), "--seed-offset", "-1"],

@@ -157,3 +157,30 @@ def test_drift_correction_on_the_turn_lattice_undoes_wrong_turn_labels(wrong_tur
     assert (heading_error(default) < heading_error(drifted)) == (wrong_turns >= 2)
     # with no closures nothing changes
     assert np.allclose(correct_poses(drifted, steps, np.zeros((0, 2), int), math.radians(30)), drifted)
+
+
+def test_closures_the_fit_cannot_make_meet_are_dropped():
+    from nolo.navigation.posegraph import correct_poses, reject_closures
+
+    # two laps of a square, labels exact: each frame of the second lap revisits its twin
+    actions = np.array(square_loop(6, 2))
+    truth = dead_reckon(actions)
+    lap = len(actions) // 2
+    revisits = [(i, i + lap) for i in range(0, lap, 3)]
+    # look-alike places: corners joined to the opposite side of the square (> 4 steps apart)
+    far = [(i, j) for i in range(0, 2 * lap, 7) for j in range(i + 10, 2 * lap, 11)
+           if np.hypot(*(truth[i, :2] - truth[j, :2])) > 4][:4]
+    assert len(far) == 4
+    closures = np.array(revisits + far)
+    steps = np.hypot(*np.diff(truth[:, :2], axis=0).T)
+    turn = math.radians(30)
+    bent = correct_poses(truth, steps, closures, turn)
+    fitted, kept = reject_closures(truth, steps, closures, turn, max_gap=2.0)
+    assert kept[: len(revisits)].all() and not kept[len(revisits):].any()
+    def error(p):
+        return np.hypot(*(p[:, :2] - truth[:, :2]).T).mean()
+
+    assert error(fitted) < 0.01 < error(bent)  # the look-alikes bent the square; without them it is exact
+    # nothing to drop: the same as correct_poses
+    same, all_kept = reject_closures(truth, steps, np.array(revisits), turn, max_gap=2.0)
+    assert all_kept.all() and np.allclose(same, correct_poses(truth, steps, np.array(revisits), turn))

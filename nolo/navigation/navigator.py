@@ -150,6 +150,14 @@ class NavigatorConfig:
     """How the robot is placed on the map (nolo.navigation.localisation)."""
     correct_drift: bool = True
     """Make the video's odometry agree with its visual loop closures (nolo.navigation.posegraph)."""
+    closure_max_gap: float = 0.0
+    """With `correct_drift`: a visual loop closure whose two ends the drift correction leaves more
+    than this many steps apart is taken for a look-alike, not a revisit: it is dropped, the walk
+    fitted again without it, and it joins nothing in the graph (`posegraph.reject_closures`).
+    0 (the default): keep every closure. At 2 on the buildings test maps (place-s0): wrong
+    closures (frames truly more than 1 m apart) 459 of 1995 -> 48 of 1550, the maps' median node
+    error 1.6 -> 0.7 m; but the buildings' random starts are level (22 against 23 of 3 x 60) and
+    the apartments' fall (83 against 91 of 3 x 45; docs/results.md)."""
     closure_stride: int = 2
     """Visual loop closures are looked for from every this-many-th node."""
     closure_sequence: float = 0.8
@@ -526,10 +534,14 @@ class HierarchicalNavigator:
         closures = self._visual_closures(emb)
         poses = walk.poses
         if self.cfg.correct_drift and len(closures):
-            from nolo.navigation.posegraph import correct_poses
+            from nolo.navigation.posegraph import correct_poses, reject_closures
 
             steps = np.hypot(*np.diff(walk.poses[:, :2], axis=0).T)
-            poses = correct_poses(walk.poses, steps, closures, self.turn)
+            if self.cfg.closure_max_gap > 0:
+                poses, kept = reject_closures(walk.poses, steps, closures, self.turn, self.cfg.closure_max_gap)
+                closures = closures[kept]
+            else:
+                poses = correct_poses(walk.poses, steps, closures, self.turn)
         graph = ContextGraph(poses, walk.frames, self.cfg.graph)
         graph.add_closures(closures)
         forward = np.zeros(len(walk.frames), dtype=bool)  # the move from each node to the next went straight on
