@@ -155,9 +155,10 @@ class NavigatorConfig:
     than this many steps apart is taken for a look-alike, not a revisit: it is dropped, the walk
     fitted again without it, and it joins nothing in the graph (`posegraph.reject_closures`).
     0 (the default): keep every closure. At 2 on the buildings test maps (place-s0): wrong
-    closures (frames truly more than 1 m apart) 459 of 1995 -> 48 of 1550, the maps' median node
-    error 1.6 -> 0.7 m; but the buildings' random starts are level (22 against 23 of 3 x 60) and
-    the apartments' fall (83 against 91 of 3 x 45; docs/results.md)."""
+    closures (frames truly more than 1 m apart) 459 of 1995 -> 48 of 1550, the maps' mean node
+    error 2.89 -> 1.17 m, and with the pose from the truth 8 against 4 of 20 random starts
+    reached; but with NOLO-H's own localisation the buildings' random starts are level (22
+    against 23 of 3 x 60) and the apartments' fall (83 against 91 of 3 x 45; docs/results.md)."""
     closure_stride: int = 2
     """Visual loop closures are looked for from every this-many-th node."""
     closure_sequence: float = 0.8
