@@ -184,3 +184,6 @@ def test_closures_the_fit_cannot_make_meet_are_dropped():
     # nothing to drop: the same as correct_poses
     same, all_kept = reject_closures(truth, steps, np.array(revisits), turn, max_gap=2.0)
     assert all_kept.all() and np.allclose(same, correct_poses(truth, steps, np.array(revisits), turn))
+    # max_gap 0 (the navigator's default): every closure kept, correct_poses alone
+    off, none_dropped = reject_closures(truth, steps, closures, turn, max_gap=0.0)
+    assert none_dropped.all() and np.allclose(off, bent)

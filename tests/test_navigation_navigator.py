@@ -536,6 +536,8 @@ def test_closure_candidates_find_the_exhaustive_search_closures(place_model, two
     assert {tuple(c) for c in fast._visual_closures(emb)} == exhaustive
     with pytest.raises(ValueError, match="closure_candidates"):
         HierarchicalNavigator(place_model[0], closure_candidates=-1)
+    with pytest.raises(ValueError, match="closure_max_gap must be >= 0"):
+        HierarchicalNavigator(place_model[0], closure_max_gap=-1)
 
 
 def test_view_alignment_favours_the_node_whose_frame_is_the_view(place_model, two_room_data):

@@ -428,6 +428,8 @@ class HierarchicalNavigator:
             raise ValueError(f"need goal_advance >= 0 and goal_colour >= 0, got {cfg.goal_advance}, {cfg.goal_colour}")
         if cfg.closure_candidates < 0:
             raise ValueError(f"closure_candidates must be >= 0 (0: every node), got {cfg.closure_candidates}")
+        if not cfg.closure_max_gap >= 0:
+            raise ValueError(f"closure_max_gap must be >= 0 steps (0: keep every closure), got {cfg.closure_max_gap}")
         self.cfg = cfg
         if num_threads:
             torch.set_num_threads(int(num_threads))
@@ -535,14 +537,11 @@ class HierarchicalNavigator:
         closures = self._visual_closures(emb)
         poses = walk.poses
         if self.cfg.correct_drift and len(closures):
-            from nolo.navigation.posegraph import correct_poses, reject_closures
+            from nolo.navigation.posegraph import reject_closures
 
             steps = np.hypot(*np.diff(walk.poses[:, :2], axis=0).T)
-            if self.cfg.closure_max_gap > 0:
-                poses, kept = reject_closures(walk.poses, steps, closures, self.turn, self.cfg.closure_max_gap)
-                closures = closures[kept]
-            else:
-                poses = correct_poses(walk.poses, steps, closures, self.turn)
+            poses, kept = reject_closures(walk.poses, steps, closures, self.turn, self.cfg.closure_max_gap)
+            closures = closures[kept]
         graph = ContextGraph(poses, walk.frames, self.cfg.graph)
         graph.add_closures(closures)
         forward = np.zeros(len(walk.frames), dtype=bool)  # the move from each node to the next went straight on

@@ -111,13 +111,16 @@ def reject_closures(poses: np.ndarray, steps: np.ndarray, closures: np.ndarray, 
                     rounds: int = 3) -> tuple[np.ndarray, np.ndarray]:
     """`correct_poses` that gives up the closures it cannot make meet: after each fit, a closure
     whose ends are more than ``max_gap`` steps apart is left out of the next fit (and one that
-    meets again comes back), for at most ``rounds`` refits. Returns the poses and a mask of the
-    closures kept. Measured on the buildings test videos (place model of the apartments): of
-    the closures the fit leaves more than 2 steps apart, 325 of 361 join places truly more than
-    1 m apart; they are 71 % of such look-alike closures, and 2 % of the true ones."""
+    meets again comes back), for at most ``rounds`` refits; ``max_gap`` 0: every closure is kept
+    (`correct_poses` alone). Returns the poses and a mask of the closures kept. Measured on the
+    buildings test videos (place model of the apartments): after the first fit, 361 closures
+    are more than 2 steps apart, and 325 of them join places truly more than 1 m apart (71 % of
+    all such look-alikes); the other 36 are 2 % of the true revisits."""
     closures = np.asarray(closures, dtype=np.int64).reshape(-1, 2)
     keep = np.ones(len(closures), dtype=bool)
     fitted = correct_poses(poses, steps, closures, turn)
+    if max_gap <= 0:
+        return fitted, keep
     for _ in range(rounds):
         gap = np.hypot(*(fitted[closures[:, 1], :2] - fitted[closures[:, 0], :2]).T)
         new = gap <= max_gap
