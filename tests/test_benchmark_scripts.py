@@ -413,3 +413,28 @@ def test_free_space_probe_prints_its_table(tiny, tiny_place_model):
     out = run_script("free_space.py", tiny_place_model, root, "--split", "train")
     assert out.returncode == 0, out.stderr
     assert "| truth \\ predicted | refused | 1-2 | 3-5 | 6+ |" in out.stdout and "ROC AUC refused" in out.stdout
+
+
+def test_walk_coverage_measures_the_floor_near_the_walk():
+    import numpy as np
+
+    from nolo.simulator.navigation import NavigationGrid
+    from tests.helpers.floor_plans import make_spec, room
+
+    probe = load_probe("walk_coverage.py")
+    grid = NavigationGrid(make_spec([room(0, 6, 0, 3)]))
+    walk = np.array([[x, 1.5] for x in np.linspace(0.5, 2.5, 9)])  # along the middle of the room's left half
+    field = probe.walk_distance(grid, walk)
+    assert probe.at(field, grid, 1.5, 1.5) < 0.06  # on the walk
+    assert abs(probe.at(field, grid, 1.5, 0.5) - 1.0) < 0.06  # 1 m to its side
+    assert abs(probe.at(field, grid, 5.5, 1.5) - 3.0) < 0.06  # 3 m beyond its end
+    share = (field[grid.navigable] <= probe.NEAR_METRES).mean()
+    assert 0.3 < share < 0.6  # the left half and a metre beyond the walk's end, of a 6 m room
+    with pytest.raises(ValueError, match="outside"):
+        probe.walk_distance(grid, np.array([[50.0, 50.0]]))
+
+
+def test_walk_coverage_refuses_a_results_folder_without_results(tiny, tmp_path):
+    root, _ = tiny
+    out = run_script("walk_coverage.py", root, "--results", tmp_path)
+    assert_one_line_error(out, "has no results.jsonl")
