@@ -589,3 +589,26 @@ def test_a_read_only_video_given_again_is_not_hashed_again(monkeypatch):
     view = frames[:2]  # read-only but not its own bytes: hashed every time
     nav._video_digest(view), nav._video_digest(view)
     assert len(calls) == 6
+
+
+def test_off_map_views_are_not_placed_on_the_map(place_model, two_room_data):
+    """off_map_match: while the views' best match with the walk's nodes stays below it on
+    average, the robot is not placed on the map (and a pose it held is dropped); at 0 the same
+    views of the walk place it."""
+    from nolo.navigation import HierarchicalNavigator
+
+    scene = Dataset(two_room_data).scenes()[0]
+    frames, labels = scene.frames(), scene.labels("ground_truth")
+    placed = {}
+    for threshold in (0.0, 1.01):  # best matches are at most 1: 1.01 says every view is off the map
+        nav = HierarchicalNavigator(place_model[0], off_map_match=threshold, approach_threshold=2.0)
+        nav.reset(frames, scene.goal_image(scene.goals[0]), labels.actions, context_static=labels.static, seed=0)
+        steps = []
+        for frame in frames[:40]:
+            nav.act(frame)
+            nav.executed(int(labels.actions[len(steps)]))  # the walk's own moves: the views follow them
+            steps.append(nav.pose is not None)
+        placed[threshold] = steps
+    assert any(placed[0.0]) and not any(placed[1.01][3:])
+    with pytest.raises(ValueError, match="off_map"):
+        HierarchicalNavigator(place_model[0], off_map_window=0)

@@ -11,6 +11,10 @@ Each is off by default and switched on with an ``experiment.`` setting of a trai
   (nolo.experimental.training.NegativeGoalSampler).
 * ``hide_observed``: each sample's observed frames masked out of its context.
 
+And one of NOLO-H (nolo.navigation.navigator), off by default: ``explore="frontier"`` or
+``"wall"``, walks off the map by frontiers of the free-space head's range readings or by the
+right-hand rule instead of the collector's walk (nolo.experimental.exploration).
+
 The training loop and the policy reach them only through ``build_model``, ``sampler_class``
 and ``training_hooks`` below (nolo.training.trainer), so nolo.model.vn_bert stays the paper's
 model. This package imports torch only when one of them is asked for.

@@ -64,6 +64,7 @@ from nolo.navigation.localisation import LocaliserConfig, ParticleLocaliser
 from nolo.navigation.obstacles import ObstacleMemory
 from nolo.navigation.odometry import wrap
 
+EXPLORERS = ("collector", "frontier", "wall")
 VIEW_MATCHES = ("place", "features", "blend", "pixels", "pixels-place", "pixels-features")
 GOAL_MATCHES = ("place", "features", "blend", "pixels", "pixels-features")
 CACHE_SIZE = 4
@@ -175,6 +176,16 @@ class NavigatorConfig:
     """Steer for the map's waypoints along a grid path around every place where the robot's own
     moves were refused (nolo.navigation.obstacles), instead of straight at them and a random
     turn at each bump: off the walk the nearest node often stands behind a wall."""
+    off_map_match: float = 0.0
+    """Off the map: while the best view match (`view_match`'s best node) averaged over the last
+    `off_map_window` steps is below this, the views match no place of the walk well, and the
+    robot is taken to be where the video never went: it is not placed on the map (a pose held
+    is dropped) and it explores. 0: off (the default). At 0.35 it keeps 96 % of the right
+    placements and 68 % of the wrong ones (replayed buildings steps), brings 16 instead of 14
+    of 34 starts off the walk to it, and reaches 6 against 7 of the buildings' 60 random
+    starts, 31 against 32 of the apartments' 45 (seed 0; docs/results.md)."""
+    off_map_window: int = 16
+    """Steps the off-map test averages the best view match over (at least 4 must be seen)."""
     relocalise_after: int = 3
     """Steps of confident particles far from the estimate before it jumps to them."""
     relocalise_distance: float = 3.0
@@ -239,6 +250,15 @@ class NavigatorConfig:
     the head says would be refused (`free_refused`). A place model without the head (written
     before it existed, or trained with `--free-steps 0`) walks as the collector does, with a
     warning. Measured: a third of the collisions, and as many goals or more (docs/results.md)."""
+    explore: str = "collector"
+    """How the robot walks where the map cannot guide it (not placed on it, the goal not in the
+    video) and when it escapes a stall: "collector" (forward until blocked, then turn, as the
+    context video was made; by the free-space head with `free_space`), "frontier" (to the
+    nearest place the free-space head saw room at and the robot has not been; needs the head,
+    else the collector's walk) or "wall" (the right-hand rule), both in
+    nolo.experimental.exploration. On the buildings' random starts neither reaches more goals:
+    "frontier" finds the walk no more often and no sooner, and reaches 17 of 3 x 60 against
+    23; "wall" 4 against 7 of 60 (seed 0; docs/results.md)."""
     free_open: float = 0.5
     """P(at least 3 steps free ahead) at which a turning robot goes forward again."""
     free_refused: float = 0.8
@@ -428,6 +448,11 @@ class HierarchicalNavigator:
             raise ValueError(f"need goal_advance >= 0 and goal_colour >= 0, got {cfg.goal_advance}, {cfg.goal_colour}")
         if cfg.closure_candidates < 0:
             raise ValueError(f"closure_candidates must be >= 0 (0: every node), got {cfg.closure_candidates}")
+        if cfg.off_map_match < 0 or cfg.off_map_window < 1:
+            raise ValueError(f"need off_map_match >= 0 (0: off) and off_map_window >= 1, "
+                             f"got {cfg.off_map_match}, {cfg.off_map_window}")
+        if cfg.explore not in EXPLORERS:
+            raise ValueError(f"explore must be one of {', '.join(EXPLORERS)}, got {cfg.explore!r}")
         if not cfg.closure_max_gap >= 0:
             raise ValueError(f"closure_max_gap must be >= 0 steps (0: keep every closure), got {cfg.closure_max_gap}")
         self.cfg = cfg
@@ -713,7 +738,14 @@ class HierarchicalNavigator:
         self.own_heading = 0.0
         self.obstacles = ObstacleMemory()
         self.obstacles.visit(*self.own_xy)
+        self.explorer = self.wall = None  # `explore` "frontier" / "wall" (nolo.experimental.exploration)
+        if self.cfg.explore != "collector":
+            from nolo.experimental.exploration import FrontierExplorer, WallFollower
+
+            self.explorer, self.wall = FrontierExplorer(self.obstacles), WallFollower(self.cfg.free_refused)
         self.recent: deque[tuple[float, float]] = deque(maxlen=self.cfg.stall_window)
+        self.matches: deque[float] = deque(maxlen=max(1, self.cfg.off_map_window))  # best view match per step
+        self.off_map = False
         self.escape = 0
         self.arriving = -1  # steps left before STOP once the goal view matched; -1: not arriving
         self.trace: list[dict] = []  # per step: pose estimate, node, waypoint, mode (for pictures and probes)
@@ -811,6 +843,12 @@ class HierarchicalNavigator:
         forward until blocked, then 1-3 turns one way."""
         if self.local_action is not None and not collector:
             return self.local_action
+        if self.cfg.explore == "wall":
+            return self.wall.act(self.last_action, blocked, self.free)
+        if self.free is not None and self.cfg.explore == "frontier":
+            action = self.explorer.act(self.own_xy, self.own_heading, math.radians(self.cfg.face_degrees))
+            if action is not None:
+                return action
         if self.free is not None:
             return self._explore_free(blocked)
         if self.explore_turns > 0:
@@ -905,11 +943,18 @@ class HierarchicalNavigator:
         if self.localiser is not None:
             match = self._view_match(unit, e_obs)
             self.localiser.observe(match)
-            self._track(*self.localiser.estimate())
             self.match_max = float(match.max())
+            self.matches.append(self.match_max)
+            self.off_map = (self.cfg.off_map_match > 0 and len(self.matches) >= 4
+                            and float(np.mean(self.matches)) < self.cfg.off_map_match)
+            self._track(*self.localiser.estimate())
+            if self.off_map:
+                self.pose = None  # the views match no place of the walk: not on the map
             self.last_match = match  # per node, this step's view match (probes read it)
         if self.uses_free_space:
             self.free = self.model.free_logits(feats[0], self.map["mean"]).softmax(-1).numpy()
+            if self.cfg.explore == "frontier":
+                self.explorer.see(self.own_xy, self.own_heading, self.free)
         to_goal = self.model.pair(e_obs, self.goal_embedding)
         self.local_action = None if self.local is None else int(self.local.act(frame))
         goal_cos = float(unit @ self.goal_unit)
@@ -1029,6 +1074,8 @@ class HierarchicalNavigator:
         if self.escape == 0 and len(self.recent) >= cfg.stall_window and math.dist(self.recent[0], self.recent[-1]) < cfg.stall_distance:
             self.escape, self.unstick_turns = cfg.escape_steps, 0
             self.recent.clear()
+            if cfg.explore == "frontier" and self.last_mode in ("explore", "escape"):
+                self.explorer.drop_target()  # the way to this frontier is where it got stuck
             if cfg.trap_cost > 0 and self.last_mode == "navigate" and self.last_waypoint >= 0:
                 g = self.map["graph"]
                 near = g.tree.query_ball_point(g.poses[self.last_waypoint, :2], cfg.trap_radius)
@@ -1059,7 +1106,10 @@ class HierarchicalNavigator:
         if self.detour:  # after a blocked move: a turn, then a step the new way
             self.detour -= 1
             return int(Action.MOVE_FORWARD), "unstick"
-        if blocked:
+        # exploring by frontiers or walls: the explorer itself handles a refused move
+        explorer_handles = self.last_mode in ("explore", "escape") and (
+            cfg.explore == "wall" or (cfg.explore == "frontier" and self.explorer.target is not None))
+        if blocked and not explorer_handles:
             on_map = self.last_mode in ("navigate", "goal_node")
             if on_map:
                 # the map says the way is free: the estimate is wrong more often than the map
