@@ -438,3 +438,44 @@ def test_walk_coverage_refuses_a_results_folder_without_results(tiny, tmp_path):
     root, _ = tiny
     out = run_script("walk_coverage.py", root, "--results", tmp_path)
     assert_one_line_error(out, "has no results.jsonl")
+
+
+def _stop_dump(path, episodes):
+    import json
+
+    with open(path, "w") as f:
+        for name, steps in episodes.items():
+            for k, (inside, p_stop, goal_cos) in enumerate(steps):
+                f.write(json.dumps({"episode": name, "step": k, "mode": "navigate", "inside": inside, "p_stop": p_stop,
+                                    "p_near": p_stop, "goal_cos": goal_cos}) + "\n")
+
+
+def test_stop_rules_scores_each_rule_at_its_first_firing(tmp_path):
+    probe = load_probe("stop_rules.py")
+    dump = tmp_path / "nostop.jsonl"
+    _stop_dump(dump, {
+        # a look-alike on the way (high P(stop), low cosine), then the goal
+        "a": [(False, 0.1, 0.1), (False, 0.9, 0.3), (True, 0.8, 0.7), (True, 0.95, 0.8)],
+        # the goal reached, P(stop) never sure there
+        "b": [(False, 0.2, 0.2), (True, 0.5, 0.7)],
+        "c": [(False, 0.1, 0.1), (False, 0.2, 0.2)],  # never near the goal
+    })
+    episodes = probe.read_episodes(dump)
+    assert probe.score(episodes, lambda s: probe.signal(s, "p_stop") >= 0.85) == (0, 1)  # the look-alike first
+    both = lambda s: (probe.signal(s, "p_stop") >= 0.75) & (probe.signal(s, "goal_cos") >= 0.6)  # noqa: E731
+    assert probe.score(episodes, both) == (1, 0)
+    assert probe.score(episodes, lambda s: probe.signal(s, "goal_cos") >= 0.6) == (2, 0)
+    out = run_script("stop_rules.py", dump, "--max-false", "0")
+    assert out.returncode == 0, out.stderr
+    assert "2 enter the success region" in out.stdout
+    assert "| goal_cos >= 0.6 | 66.7% (2) | 0.0% (0) | 1.00 |" in out.stdout
+    assert "whose p_stop stays below 0.7 there: 1 of 2" in out.stdout
+
+
+def test_stop_rules_refuses_a_dump_made_with_stop_on(tmp_path):
+    import json
+
+    dump = tmp_path / "withstop.jsonl"
+    dump.write_text(json.dumps({"episode": "a", "step": 0, "mode": "stop", "inside": True, "p_stop": 0.9,
+                                "p_near": 0.9, "goal_cos": 0.9}) + "\n")
+    assert_one_line_error(run_script("stop_rules.py", dump), "make the dump with STOP off")
