@@ -612,3 +612,23 @@ def test_off_map_views_are_not_placed_on_the_map(place_model, two_room_data):
     assert any(placed[0.0]) and not any(placed[1.01][3:])
     with pytest.raises(ValueError, match="off_map"):
         HierarchicalNavigator(place_model[0], off_map_window=0)
+
+
+def test_near_scan_looks_all_around_once_per_place_near_the_goal(place_model, two_room_data):
+    """near_scan: where the goal view is first put near, a whole turn on the spot (STOP may fire
+    on any of its headings); not again within near_scan_radius of that place."""
+    from nolo.actions import Action
+    from nolo.navigation import HierarchicalNavigator
+
+    scene = Dataset(two_room_data).scenes()[0]
+    frames, labels = scene.frames(), scene.labels("ground_truth")
+    nav = HierarchicalNavigator(place_model[0], near_scan=1e-9, approach_threshold=2.0)  # any view is "near"
+    nav.reset(frames, scene.goal_image(scene.goals[0]), labels.actions, context_static=labels.static, seed=0)
+    nav.act(frames[0])
+    to_goal = _goal_signals(nav, frames[0])
+    nav.scan_turns, nav.scan_places, nav.escape = 0, [], 0
+    decisions = [nav._decide(to_goal, False, {}, 0.0) for _ in range(nav.turns_per_circle + 1)]
+    assert decisions[: nav.turns_per_circle] == [(Action.TURN_LEFT, "scan")] * nav.turns_per_circle
+    assert decisions[-1][1] != "scan"  # the same place: no second look around
+    nav.own_xy = (nav.own_xy[0] + 10.0, nav.own_xy[1])  # far from it: looks again
+    assert nav._decide(to_goal, False, {}, 0.0) == (Action.TURN_LEFT, "scan")

@@ -212,6 +212,15 @@ class NavigatorConfig:
     """Arrival: when the view's centred-feature cosine to the goal image reaches this (above
     1, the default: never), the goal is in front but usually still a little too far (the views that
     match best lie 1-1.4 m from the object, the goal images within 1 m): ..."""
+    near_scan: float = 0.0
+    """Look all around (a whole turn on the spot) where P(the goal view within `approach_steps`)
+    first reaches this, once per place (`near_scan_radius`): inside the goal's region but not
+    facing it, one of the headings shows the goal as the goal image does, where STOP's
+    P(within `stop_steps`) is sure. 0: off (the default). At 0.9 with `stop_threshold` 0.8 under
+    the Habitat rule: 28 against 26 of 3 x 45 random starts, false STOPs 5 against 6; under the
+    paper's rule 91 of 135 either way (docs/results.md): level."""
+    near_scan_radius: float = 4.0
+    """Steps from every place it looked all around before `near_scan` looks again."""
     arrive_steps: int = 3
     """... it walks this many more steps straight on (a blocked move ends them early: the
     object, or what stands in front of it), then STOPs."""
@@ -748,6 +757,8 @@ class HierarchicalNavigator:
         self.off_map = False
         self.escape = 0
         self.arriving = -1  # steps left before STOP once the goal view matched; -1: not arriving
+        self.scan_turns = 0  # `near_scan`: turns left of a look all around
+        self.scan_places: list[tuple[float, float]] = []
         self.trace: list[dict] = []  # per step: pose estimate, node, waypoint, mode (for pictures and probes)
 
     def _replan(self) -> None:
@@ -1071,6 +1082,16 @@ class HierarchicalNavigator:
                 return int(Action.STOP), "stop"
             self.arriving -= 1
             return int(Action.MOVE_FORWARD), "arrive"
+        if self.scan_turns > 0:  # `near_scan`: looking all around near the goal
+            self.scan_turns -= 1
+            if self.scan_turns == 0:
+                self.recent.clear()  # turning on the spot is not being stuck
+            return int(Action.TURN_LEFT), "scan"
+        if (cfg.near_scan > 0 and p_near >= cfg.near_scan
+                and all(math.dist(self.own_xy, q) > cfg.near_scan_radius for q in self.scan_places)):
+            self.scan_places.append(self.own_xy)
+            self.scan_turns = self.turns_per_circle - 1
+            return int(Action.TURN_LEFT), "scan"
         if self.escape == 0 and len(self.recent) >= cfg.stall_window and math.dist(self.recent[0], self.recent[-1]) < cfg.stall_distance:
             self.escape, self.unstick_turns = cfg.escape_steps, 0
             self.recent.clear()
