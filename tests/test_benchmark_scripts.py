@@ -438,6 +438,8 @@ def test_walk_coverage_refuses_a_results_folder_without_results(tiny, tmp_path):
     root, _ = tiny
     out = run_script("walk_coverage.py", root, "--results", tmp_path)
     assert_one_line_error(out, "has no results.jsonl")
+    (tmp_path / "results.jsonl").write_text('{"episode_id": "x", "success": tru\n')
+    assert_one_line_error(run_script("walk_coverage.py", root, "--results", tmp_path), "results.jsonl is damaged")
 
 
 def _stop_dump(path, episodes):
@@ -479,3 +481,5 @@ def test_stop_rules_refuses_a_dump_made_with_stop_on(tmp_path):
     dump.write_text(json.dumps({"episode": "a", "step": 0, "mode": "stop", "inside": True, "p_stop": 0.9,
                                 "p_near": 0.9, "goal_cos": 0.9}) + "\n")
     assert_one_line_error(run_script("stop_rules.py", dump), "make the dump with STOP off")
+    dump.write_text("[1, 2]\n")
+    assert_one_line_error(run_script("stop_rules.py", dump), "not a step record")

@@ -632,3 +632,5 @@ def test_near_scan_looks_all_around_once_per_place_near_the_goal(place_model, tw
     assert decisions[-1][1] != "scan"  # the same place: no second look around
     nav.own_xy = (nav.own_xy[0] + 10.0, nav.own_xy[1])  # far from it: looks again
     assert nav._decide(to_goal, False, {}, 0.0) == (Action.TURN_LEFT, "scan")
+    with pytest.raises(ValueError, match="near_scan"):
+        HierarchicalNavigator(place_model[0], near_scan_radius=-1)

@@ -41,6 +41,8 @@ def read_episodes(path: str | Path) -> dict[str, list[dict]]:
     with open(path) as f:
         for line in f:
             step = json.loads(line)
+            if not isinstance(step, dict):
+                raise ValueError(f"{path}: a line is not a step record (a navigator_diagnostics.py --dump file?)")
             if step.get("mode") == "stop":
                 raise ValueError(f"{path}: episode {step['episode']} STOPs at step {step['step']}: make the dump "
                                  "with STOP off (--stop-threshold 1.0 --set stop_cosine=2.0)")

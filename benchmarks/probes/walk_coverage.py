@@ -63,9 +63,16 @@ def main(argv: list[str] | None = None) -> int:
     args = ap.parse_args(argv)
     if not Path(args.dataset).is_dir():
         ap.error(f"dataset {args.dataset} is not a folder")
+    runs = {}
     for d in args.results:
         if not (Path(d) / "results.jsonl").is_file():
             ap.error(f"--results {d} has no results.jsonl (a folder written by `nolo eval`)")
+        try:
+            runs[d] = [json.loads(line) for line in open(Path(d) / "results.jsonl") if line.strip()]
+            if not all({"episode_id", "success", "path"} <= set(r) for r in runs[d]):
+                raise ValueError("a record lacks episode_id, success or path")
+        except (ValueError, TypeError) as e:
+            ap.error(f"--results {d}: results.jsonl is damaged ({e})")
 
     from nolo.data.dataset import Dataset
     from nolo.simulator.navigation import NavigationGrid
@@ -97,8 +104,7 @@ def main(argv: list[str] | None = None) -> int:
           f"more than 3 m {np.sum(starts > 3.0)}; goal region more than {NEAR_METRES:g} m from it {np.sum(goals > NEAR_METRES)}; "
           f"both on the walk (start within {FAR_START:g} m, goal region within {NEAR_METRES:g} m) {served.sum()} ({served.mean():.0%})")
 
-    for d in args.results:
-        rows = [json.loads(line) for line in open(Path(d) / "results.jsonl")]
+    for d, rows in runs.items():
         rows = [r for r in rows if r["episode_id"] in episodes]
         if not rows:
             print(f"\n{d}: none of its episodes is in {args.split} / {args.protocol}")

@@ -35,9 +35,15 @@ import math
 import numpy as np
 
 from nolo.navigation.obstacles import CELL, ObstacleMemory
+from nolo.navigation.odometry import wrap
 
 RAY_EDGES = (1, 3, 6)
 """Steps free ahead that the free-space head's classes (0, 1-2, 3-5, 6+) guarantee."""
+
+
+def _centre(cell: tuple[int, int]) -> tuple[float, float]:
+    """The middle of an obstacle-memory cell, in steps."""
+    return (cell[0] + 0.5) * CELL, (cell[1] + 0.5) * CELL
 
 
 class FrontierExplorer:
@@ -110,18 +116,15 @@ class FrontierExplorer:
         return [e for e in self.ends if e not in self.obstacles.blocked and e not in self.given_up]
 
     def _choose(self, xy: tuple[float, float], heading: float) -> tuple[int, int] | None:
-        best, best_cost = None, math.inf
+        best, best_cost, best_distance = None, math.inf, 0.0
         for e in self.frontiers():
-            tx, ty = (e[0] + 0.5) * CELL, (e[1] + 0.5) * CELL
+            tx, ty = _centre(e)
             d = math.hypot(tx - xy[0], ty - xy[1])
-            off = abs(math.atan2(math.sin(math.atan2(ty - xy[1], tx - xy[0]) - heading),
-                                 math.cos(math.atan2(ty - xy[1], tx - xy[0]) - heading)))
-            cost = d + self.turn_cost * off
+            cost = d + self.turn_cost * abs(float(wrap(math.atan2(ty - xy[1], tx - xy[0]) - heading)))
             if cost < best_cost:
-                best, best_cost = e, cost
+                best, best_cost, best_distance = e, cost, d
         if best is not None:
-            d = math.hypot((best[0] + 0.5) * CELL - xy[0], (best[1] + 0.5) * CELL - xy[1])
-            self.budget = int(self.patience * d) + 8
+            self.budget = int(self.patience * best_distance) + 8
         return best
 
     def act(self, xy: tuple[float, float], heading: float, face: float) -> int | None:
@@ -147,8 +150,7 @@ class FrontierExplorer:
             self.target = self._choose(xy, heading)
             if self.target is None:
                 return None
-        t = ((self.target[0] + 0.5) * CELL, (self.target[1] + 0.5) * CELL)
-        return self.obstacles.steer(xy, heading, t, face)
+        return self.obstacles.steer(xy, heading, _centre(self.target), face)
 
     def scanned(self, xy: tuple[float, float]) -> None:
         """The robot turned all around at ``xy`` (here, or by the caller's own look around)."""

@@ -460,6 +460,8 @@ class HierarchicalNavigator:
         if cfg.off_map_match < 0 or cfg.off_map_window < 1:
             raise ValueError(f"need off_map_match >= 0 (0: off) and off_map_window >= 1, "
                              f"got {cfg.off_map_match}, {cfg.off_map_window}")
+        if cfg.near_scan < 0 or cfg.near_scan_radius < 0:
+            raise ValueError(f"need near_scan >= 0 (0: off) and near_scan_radius >= 0, got {cfg.near_scan}, {cfg.near_scan_radius}")
         if cfg.explore not in EXPLORERS:
             raise ValueError(f"explore must be one of {', '.join(EXPLORERS)}, got {cfg.explore!r}")
         if not cfg.closure_max_gap >= 0:
@@ -754,7 +756,6 @@ class HierarchicalNavigator:
             self.explorer, self.wall = FrontierExplorer(self.obstacles), WallFollower(self.cfg.free_refused)
         self.recent: deque[tuple[float, float]] = deque(maxlen=self.cfg.stall_window)
         self.matches: deque[float] = deque(maxlen=max(1, self.cfg.off_map_window))  # best view match per step
-        self.off_map = False
         self.escape = 0
         self.arriving = -1  # steps left before STOP once the goal view matched; -1: not arriving
         self.scan_turns = 0  # `near_scan`: turns left of a look all around
@@ -956,10 +957,10 @@ class HierarchicalNavigator:
             self.localiser.observe(match)
             self.match_max = float(match.max())
             self.matches.append(self.match_max)
-            self.off_map = (self.cfg.off_map_match > 0 and len(self.matches) >= 4
-                            and float(np.mean(self.matches)) < self.cfg.off_map_match)
+            off_map = (self.cfg.off_map_match > 0 and len(self.matches) >= 4
+                       and float(np.mean(self.matches)) < self.cfg.off_map_match)
             self._track(*self.localiser.estimate())
-            if self.off_map:
+            if off_map:
                 self.pose = None  # the views match no place of the walk: not on the map
             self.last_match = match  # per node, this step's view match (probes read it)
         if self.uses_free_space:
