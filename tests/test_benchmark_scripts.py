@@ -447,9 +447,10 @@ def _stop_dump(path, episodes):
 
     with open(path, "w") as f:
         for name, steps in episodes.items():
-            for k, (inside, p_stop, goal_cos) in enumerate(steps):
-                f.write(json.dumps({"episode": name, "step": k, "mode": "navigate", "inside": inside, "p_stop": p_stop,
-                                    "p_near": p_stop, "goal_cos": goal_cos}) + "\n")
+            for k, (inside, p_stop, goal_cos, *detect) in enumerate(steps):
+                step = {"episode": name, "step": k, "mode": "navigate", "inside": inside, "p_stop": p_stop,
+                        "p_near": p_stop, "goal_cos": goal_cos}
+                f.write(json.dumps(step | ({"goal_detect": detect[0]} if detect else {})) + "\n")
 
 
 def test_stop_rules_scores_each_rule_at_its_first_firing(tmp_path):
@@ -472,6 +473,23 @@ def test_stop_rules_scores_each_rule_at_its_first_firing(tmp_path):
     assert "2 enter the success region" in out.stdout
     assert "| goal_cos >= 0.6 | 66.7% (2) | 0.0% (0) | 1.00 |" in out.stdout
     assert "whose p_stop stays below 0.7 there: 1 of 2" in out.stdout
+
+
+def test_stop_rules_scores_the_goal_detector_on_views_in_a_row(tmp_path):
+    probe = load_probe("stop_rules.py")
+    dump = tmp_path / "detect.jsonl"
+    _stop_dump(dump, {
+        # one sure view of a look-alike passing by, then the goal, sure on two views in a row
+        "a": [(False, 0.1, 0.1, 0.95), (False, 0.1, 0.1, 0.2), (True, 0.2, 0.5, 0.95), (True, 0.2, 0.5, 0.96)],
+        "b": [(False, 0.1, 0.1, 0.1), (True, 0.3, 0.6, 0.6)],
+    })
+    episodes = probe.read_episodes(dump)
+    assert probe.score(episodes, lambda s: probe.signal(s, "goal_detect") >= 0.9) == (0, 1)
+    assert probe.score(episodes, lambda s: probe.in_a_row(probe.signal(s, "goal_detect") >= 0.9, 2)) == (1, 0)
+    out = run_script("stop_rules.py", dump, "--max-false", "0", "--top", "1000")
+    assert out.returncode == 0, out.stderr
+    assert "| goal_detect >= 0.9 on 2 views in a row | 50.0% (1) | 0.0% (0) | 0.50 |" in out.stdout
+    assert "whose goal_detect stays below 0.9 there: 1 of 2" in out.stdout
 
 
 def test_stop_rules_refuses_a_dump_made_with_stop_on(tmp_path):

@@ -1,5 +1,5 @@
 """Goal ranking helpers of NOLO-H: the walk-forward advance of the goal scores and the
-distinctive-colour term (nolo.navigation.navigator)."""
+distinctive-colour term, the goal detector's views and fit (nolo.navigation.navigator)."""
 
 import numpy as np
 
@@ -35,3 +35,28 @@ def test_colour_match_prefers_the_frame_with_the_goal_s_rare_colour():
     assert match.argmax() == 2 and match[2] > 0.9 and match[1] == 0
     # a goal whose colours are all grey gives no colour evidence
     assert not colour_match(hist, colour_histograms(grey[None])[0]).any()
+
+
+def test_goal_views_are_nearer_crops_of_the_goal_made_the_same_from_a_seed():
+    from nolo.navigation.navigator import goal_views
+
+    rng = np.random.default_rng(0)
+    goal = rng.integers(0, 255, (40, 60, 3), dtype=np.uint8)
+    views = goal_views(goal, 5, seed=3)
+    assert views.shape == (5, 40, 60, 3) and views.dtype == np.uint8
+    assert np.array_equal(views, goal_views(goal, 5, seed=3)) and not np.array_equal(views, goal_views(goal, 5, seed=4))
+    assert not any(np.array_equal(v, goal) for v in views)
+
+
+def test_goal_detector_tells_the_goal_s_views_from_the_video_s_frames():
+    from nolo.navigation.navigator import fit_goal_detector
+
+    rng = np.random.default_rng(0)
+    d = 32
+    direction = np.zeros(d, np.float32)
+    direction[0] = 1.0
+    pos = rng.normal(0, 0.3, (20, d)).astype(np.float32) + 2 * direction
+    neg = rng.normal(0, 0.3, (300, d)).astype(np.float32)
+    w, b = fit_goal_detector(pos, neg)
+    prob = lambda x: 1 / (1 + np.exp(-(x @ w + b)))  # noqa: E731
+    assert prob(2 * direction) > 0.9 and prob(np.zeros(d, np.float32)) < 0.1

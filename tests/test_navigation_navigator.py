@@ -634,3 +634,33 @@ def test_near_scan_looks_all_around_once_per_place_near_the_goal(place_model, tw
     assert nav._decide(to_goal, False, {}, 0.0) == (Action.TURN_LEFT, "scan")
     with pytest.raises(ValueError, match="near_scan"):
         HierarchicalNavigator(place_model[0], near_scan_radius=-1)
+
+
+def test_the_goal_detector_is_sure_of_the_goal_s_views_and_stops_after_a_run_of_them(place_model, two_room_data):
+    """goal_detector: a classifier fitted at reset on the goal image's views against the video's
+    frames; STOP after stop_detect_steps views in a row it is sure of, not before."""
+    from nolo.actions import Action
+    from nolo.navigation import HierarchicalNavigator
+
+    scene = Dataset(two_room_data).scenes()[0]
+    frames, labels = scene.frames(), scene.labels("ground_truth")
+    goal = scene.goal_image(scene.goals[0])
+    nav = HierarchicalNavigator(place_model[0], stop_threshold=1.0, goal_detector=16, stop_detect=0.9, stop_detect_steps=2)
+    nav.reset(frames, goal, labels.actions, context_static=labels.static, seed=0)
+    cos = nav.map["unit"].numpy() @ nav.goal_unit.numpy()
+    far = frames[nav.map["graph"].frames[int(np.argmin(cos))]]  # the view least like the goal image
+    assert nav.act(far) != Action.STOP and nav.trace[-1]["goal_detect"] < 0.5
+    nav.executed(int(Action.TURN_LEFT))
+    acts = []
+    for _ in range(2):
+        acts.append(nav.act(goal))
+        nav.executed(int(Action.TURN_LEFT))
+    assert nav.trace[-2]["goal_detect"] >= 0.9 and acts == [acts[0], Action.STOP] and acts[0] != Action.STOP
+    plain = HierarchicalNavigator(place_model[0], stop_threshold=1.0)  # off by default: nothing traced
+    plain.reset(frames, goal, labels.actions, context_static=labels.static, seed=0)
+    plain.act(goal)
+    assert "goal_detect" not in plain.trace[-1]
+    with pytest.raises(ValueError, match="goal_detector"):
+        HierarchicalNavigator(place_model[0], stop_detect=0.9)
+    with pytest.raises(ValueError, match="stop_detect_steps"):
+        HierarchicalNavigator(place_model[0], goal_detector=8, stop_detect_steps=0)

@@ -7,7 +7,9 @@
 A STOP only ends an episode: up to the step where a rule would first fire, the episode is the
 one the run without STOP recorded. So every rule that STOPs at once on the navigator's own
 per-step signals (P(goal view within 1 step) `p_stop`, within 5 `p_near`, the view's
-centred-feature cosine to the goal image `goal_cos`) is scored exactly from that one dump: its
+centred-feature cosine to the goal image `goal_cos`, and in a dump made with `--set
+goal_detector=32` the goal detector's probability `goal_detect`, alone, on k views in a row,
+or with `p_near`) is scored exactly from that one dump: its
 STOP succeeds when that step's pose is in the goal's success region (the Habitat rule), and is
 a false STOP otherwise. The share of episodes that ever enter the region is what the same run
 reaches under the paper's rule, the ceiling of any STOP.
@@ -30,7 +32,9 @@ from pathlib import Path
 import numpy as np
 
 SIGNALS = ("p_stop", "p_near", "goal_cos")
+DETECTOR = "goal_detect"  # the goal detector's probability, in dumps made with goal_detector on
 THRESHOLDS = tuple(round(t, 2) for t in np.arange(0.3, 1.0, 0.05))
+DETECTOR_THRESHOLDS = (0.5, 0.7, 0.8, 0.9, 0.95, 0.98, 0.99, 0.995, 0.999)
 COSINES = (0.4, 0.5, 0.55, 0.6, 0.65, 0.7, 0.75)
 
 
@@ -73,13 +77,28 @@ def signal(steps: list[dict], key: str) -> np.ndarray:
     return np.array([float(s[key]) for s in steps])
 
 
-def rules():
-    """(name, fires) of every rule tried: one signal above a threshold, and P(stop) and the cosine together."""
+def in_a_row(fires: np.ndarray, k: int) -> np.ndarray:
+    """Per step: ``fires`` held on this step and the k - 1 before it (`stop_detect_steps`)."""
+    run = np.convolve(fires.astype(int), np.ones(k, int))[: len(fires)]
+    return run >= k
+
+
+def rules(detector: bool = False):
+    """(name, fires) of every rule tried: one signal above a threshold, and P(stop) and the
+    cosine together; with ``detector``, the goal detector alone and with P(near) too."""
     for key, t in itertools.product(SIGNALS, THRESHOLDS):
         yield f"{key} >= {t:g}", lambda s, key=key, t=t: signal(s, key) >= t
     for t, c in itertools.product(THRESHOLDS, COSINES):
         yield (f"p_stop >= {t:g} and goal_cos >= {c:g}",
                lambda s, t=t, c=c: (signal(s, "p_stop") >= t) & (signal(s, "goal_cos") >= c))
+    if detector:
+        for d, k in itertools.product(DETECTOR_THRESHOLDS, (1, 2, 3)):
+            name = f"{DETECTOR} >= {d:g}" + ("" if k == 1 else f" on {k} views in a row")
+            yield name, lambda s, d=d, k=k: in_a_row(signal(s, DETECTOR) >= d, k)
+        for d in DETECTOR_THRESHOLDS:
+            for t in THRESHOLDS:
+                yield (f"{DETECTOR} >= {d:g} and p_near >= {t:g}",
+                       lambda s, d=d, t=t: (signal(s, DETECTOR) >= d) & (signal(s, "p_near") >= t))
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -100,7 +119,8 @@ def main(argv: list[str] | None = None) -> int:
     ceiling = sum(any(s["inside"] for s in steps) for steps in episodes.values())
     print(f"{n} episodes, {sum(len(s) for s in episodes.values())} steps; {ceiling} enter the success region "
           f"({ceiling / n:.1%}: the paper's rule, the ceiling of any STOP)")
-    scored = [(name, *score(episodes, fires)) for name, fires in rules()]
+    detector = all(DETECTOR in s for steps in episodes.values() for s in steps)
+    scored = [(name, *score(episodes, fires)) for name, fires in rules(detector)]
     within = sorted((r for r in scored if r[2] <= args.max_false * n), key=lambda r: (-r[1], r[2]))
     print("\n| rule (STOP at the first step where) | SR under the Habitat rule | false STOPs | x the paper's rule |")
     print("|---|---|---|---|")
@@ -112,6 +132,12 @@ def main(argv: list[str] | None = None) -> int:
     for t in (0.5, 0.7, 0.8):
         low = sum(m < t for m in inside_max)
         print(f"episodes in the region whose p_stop stays below {t:g} there: {low} of {len(inside_max)}")
+    if detector:
+        inside_max = [max(float(s[DETECTOR]) for s in steps if s["inside"]) for steps in episodes.values()
+                      if any(s["inside"] for s in steps)]
+        for t in (0.5, 0.9, 0.99):
+            low = sum(m < t for m in inside_max)
+            print(f"episodes in the region whose {DETECTOR} stays below {t:g} there: {low} of {len(inside_max)}")
     return 0
 
 

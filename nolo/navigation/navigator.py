@@ -212,6 +212,19 @@ class NavigatorConfig:
     """Arrival: when the view's centred-feature cosine to the goal image reaches this (above
     1, the default: never), the goal is in front but usually still a little too far (the views that
     match best lie 1-1.4 m from the object, the goal images within 1 m): ..."""
+    goal_detector: int = 0
+    """Fit a detector of the goal's view for this episode at reset (0: off, the default): a
+    logistic regression on the centred frozen features, the goal image and this many random
+    crops, shifts, flips and exposures of it against the context video's frames (less the 3 %
+    most like the goal image, which may show it from near). It discounts what the goal image
+    shares with the rest of this house. Its probability for each view is traced as
+    `goal_detect`, and STOPs at `stop_detect`."""
+    stop_detect: float = 2.0
+    """STOP when the goal detector's probability reaches this on `stop_detect_steps` views in a
+    row (above 1, the default: never; needs `goal_detector`)."""
+    stop_detect_steps: int = 3
+    """Views in a row the goal detector must be sure of before STOP (one sure view is often a
+    look-alike passing by)."""
     near_scan: float = 0.0
     """Look all around (a whole turn on the spot) where P(the goal view within `approach_steps`)
     first reaches this, once per place (`near_scan_radius`): inside the goal's region but not
@@ -354,6 +367,37 @@ def _small_grey(frame: np.ndarray) -> np.ndarray:
     return cv2.resize(g, (48, max(8, round(g.shape[0] * 48 / g.shape[1]))), interpolation=cv2.INTER_AREA)
 
 
+def goal_views(goal: np.ndarray, count: int, seed: int = 0) -> np.ndarray:
+    """``count`` views of a goal image as the robot might see its object from near the goal
+    image's pose: random crops of 55-100 % of the side (nearer), shifted, flipped, brighter or
+    darker, resized back to the image's size (N, H, W, 3) uint8. Deterministic from ``seed``."""
+    import cv2
+
+    rng = np.random.default_rng(seed)
+    h, w = goal.shape[:2]
+    out = np.empty((count, h, w, 3), np.uint8)
+    for k in range(count):
+        s = rng.uniform(0.55, 1.0)
+        ch, cw = max(8, int(h * s)), max(8, int(w * s))
+        y, x = rng.integers(0, h - ch + 1), rng.integers(0, w - cw + 1)
+        view = cv2.resize(np.ascontiguousarray(goal[y:y + ch, x:x + cw]), (w, h), interpolation=cv2.INTER_AREA)
+        if rng.random() < 0.5:
+            view = view[:, ::-1]
+        out[k] = np.clip(view.astype(np.float32) * rng.uniform(0.8, 1.2), 0, 255).astype(np.uint8)
+    return out
+
+
+def fit_goal_detector(positives: np.ndarray, negatives: np.ndarray) -> tuple[np.ndarray, float]:
+    """(weights, bias) of a logistic regression telling ``positives`` (the goal's views, centred
+    unit features) from ``negatives`` (the video's other frames), classes weighted equally."""
+    from sklearn.linear_model import LogisticRegression
+
+    x = np.concatenate([positives, negatives])
+    y = np.r_[np.ones(len(positives)), np.zeros(len(negatives))]
+    clf = LogisticRegression(C=1.0, class_weight="balanced", max_iter=500).fit(x, y)
+    return clf.coef_[0].astype(np.float32), float(clf.intercept_[0])
+
+
 def colour_histograms(images: np.ndarray, side: int = 48) -> np.ndarray:
     """(N, H, W, 3) uint8 RGB -> (N, 12 * 4) share of each image's pixels per hue x saturation
     bin, at ``side`` x ``side`` pixels; grey, white and dark pixels (saturation or value below
@@ -455,6 +499,11 @@ class HierarchicalNavigator:
             raise ValueError(f"need view_align >= 0 and view_align_scale > 0, got {cfg.view_align}, {cfg.view_align_scale}")
         if cfg.goal_advance < 0 or cfg.goal_colour < 0:
             raise ValueError(f"need goal_advance >= 0 and goal_colour >= 0, got {cfg.goal_advance}, {cfg.goal_colour}")
+        if cfg.goal_detector < 0 or cfg.stop_detect_steps < 1:
+            raise ValueError(f"need goal_detector >= 0 (0: off) and stop_detect_steps >= 1, "
+                             f"got {cfg.goal_detector}, {cfg.stop_detect_steps}")
+        if cfg.stop_detect <= 1 and cfg.goal_detector == 0:
+            raise ValueError(f"stop_detect={cfg.stop_detect} needs the goal detector: set goal_detector (e.g. 32)")
         if cfg.closure_candidates < 0:
             raise ValueError(f"closure_candidates must be >= 0 (0: every node), got {cfg.closure_candidates}")
         if cfg.off_map_match < 0 or cfg.off_map_window < 1:
@@ -692,6 +741,14 @@ class HierarchicalNavigator:
         keep = order[(score[order] >= self.cfg.goal_relative * best)][: self.cfg.max_goal_nodes]
         self.goal_scores = score
         self.goal_present = float(place.max())
+        self.detector = None
+        if self.cfg.goal_detector > 0:
+            unit = self.map["unit"].numpy()
+            cos = unit @ self.goal_unit.numpy()
+            far = cos < np.quantile(cos, 0.97)  # the frames most like the goal image may show it near
+            views = np.concatenate([self.goal_rgb[None], goal_views(self.goal_rgb, self.cfg.goal_detector)])
+            pos = torch.nn.functional.normalize(self._features(views) - self.map["mean"], dim=1).numpy()
+            self.detector = fit_goal_detector(pos, unit[far])
         return keep, place[keep]
 
     def reset(self, context_frames, goal_image, context_actions=None, seed: int | None = None,
@@ -705,6 +762,7 @@ class HierarchicalNavigator:
             self.goal_embedding = self._goal_embedding(goal_image)
             self.goal_nodes, self.goal_confidence, self.goal_scores = np.zeros(0, np.int64), np.zeros(1), np.zeros(0)
             self.goal_present = 0.0
+            self.detector = None
         else:
             self.prepare(context_frames, context_actions, context_static)
             self.goal_nodes, self.goal_confidence = self.locate_goal(goal_image)
@@ -731,6 +789,7 @@ class HierarchicalNavigator:
             self.localiser.rng = self.rng
             self.localiser.reset()
         self.last_action = None
+        self.detect_run = 0  # views in a row the goal detector was sure of (`stop_detect`)
         self.last_small = None
         self.last_frame, self.last_features = None, None
         self.disagree = 0
@@ -972,6 +1031,10 @@ class HierarchicalNavigator:
         goal_cos = float(unit @ self.goal_unit)
         step = {"blocked": blocked, "margin": round(float(self.margin), 2), "goal_cos": round(goal_cos, 4),
                 "view_match": round(self.match_max, 4)}
+        if self.detector is not None:
+            w, b = self.detector
+            step["goal_detect"] = round(float(1 / (1 + np.exp(-(float(unit.numpy() @ w) + b)))), 4)
+            self.detect_run = self.detect_run + 1 if step["goal_detect"] >= self.cfg.stop_detect else 0
         if self.goal_templates and goal_cos >= self.cfg.object_cosine:
             scale, ncc, x = object_scale(self.goal_templates, frame)
             step.update(object_scale=scale, object_ncc=round(ncc, 3), object_x=round(x, 3))
@@ -1074,7 +1137,7 @@ class HierarchicalNavigator:
         p_stop = float(to_goal.within(cfg.stop_steps))
         p_near = float(to_goal.within(cfg.approach_steps))
         step["p_stop"], step["p_near"] = round(p_stop, 3), round(p_near, 3)
-        if p_stop >= cfg.stop_threshold:
+        if p_stop >= cfg.stop_threshold or self.detect_run >= cfg.stop_detect_steps:
             return int(Action.STOP), "stop"
         if self.arriving < 0 and goal_cos >= cfg.stop_cosine:
             self.arriving = cfg.arrive_steps
