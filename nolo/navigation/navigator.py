@@ -218,7 +218,11 @@ class NavigatorConfig:
     crops, shifts, flips and exposures of it against the context video's frames (less the 3 %
     most like the goal image, which may show it from near). It discounts what the goal image
     shares with the rest of this house. Its probability for each view is traced as
-    `goal_detect`, and STOPs at `stop_detect`."""
+    `goal_detect`, and STOPs at `stop_detect`. Over the steps of 45 unseen-room episodes it
+    tells views inside the goal's success region from the others with ROC AUC 0.87 (the
+    centred cosine to the goal image: 0.86), and its STOP rule is the surer one: under the
+    Habitat rule 17.8 % of the random starts with 5.9 % false STOPs, against 11.9 % and 3.0 %
+    for `stop_threshold` 0.8 (3 seeds; docs/results.md). Costs about 0.4 s a reset."""
     stop_detect: float = 2.0
     """STOP when the goal detector's probability reaches this on `stop_detect_steps` views in a
     row (above 1, the default: never; needs `goal_detector`)."""
