@@ -501,3 +501,34 @@ def test_stop_rules_refuses_a_dump_made_with_stop_on(tmp_path):
     assert_one_line_error(run_script("stop_rules.py", dump), "make the dump with STOP off")
     dump.write_text("[1, 2]\n")
     assert_one_line_error(run_script("stop_rules.py", dump), "not a step record")
+
+
+def test_goal_detectors_scores_each_rule_at_its_first_firing_and_pools_windows():
+    import numpy as np
+
+    probe = load_probe("goal_detectors.py")
+    # a look-alike passing by (sure on one view), then the goal, sure on two views in a row
+    a = (np.array([0.95, 0.2, 0.95, 0.96]), np.array([False, False, True, True]))
+    b = (np.array([0.1, 0.6, 0.99]), np.array([False, True, True]))
+    signals, insides = [a[0], b[0]], [a[1], b[1]]
+    assert probe.first_fire(a[0], 0.9, 1) == 0 and probe.first_fire(a[0], 0.9, 2) == 3
+    assert probe.score_rule(signals, insides, 0.9, 1) == (1, 1)
+    assert probe.score_rule(signals, insides, 0.9, 2) == (1, 0)
+    # a gate that allows the look-alike's step no STOP
+    assert probe.score_rule(signals, insides, 0.9, 1, [a[1], b[1]]) == (2, 0)
+    best = probe.best_rules(signals, insides)
+    assert best[0] == (1, 0, 0.7, 2) and best[2] == (1, 1, 0.7, 1)
+    maps = torch.arange(2 * 3 * 4 * 4, dtype=torch.float32).reshape(2, 3, 4, 4)
+    whole, windows = probe.window_features(maps)
+    assert whole.shape == (2, 3) and windows.shape == (2, 4, 3)
+    assert torch.equal(windows[:, 0], maps[:, :, :3, :3].mean((2, 3)))
+    assert torch.equal(windows[:, 3], maps[:, :, 1:, 1:].mean((2, 3)))
+
+
+def test_goal_detectors_refuses_a_run_folder_that_was_never_recorded(tiny, tiny_place_model, tmp_path):
+    root, _ = tiny
+    out = run_script("goal_detectors.py", "score", tiny_place_model, root, tmp_path / "none")
+    assert_one_line_error(out, "run folder not found")
+    (tmp_path / "empty").mkdir()
+    out = run_script("goal_detectors.py", "score", tiny_place_model, root, tmp_path / "empty")
+    assert_one_line_error(out, "holds no recorded episodes")
