@@ -25,9 +25,10 @@ and is false otherwise. Variants:
   goal node, facing it or approaching (`goal_node`, `face_goal`, `approach`);
 * `navigator, not escaping`: no STOP during an escape walk.
 
-Prints the ceiling (episodes that enter the region: the run's SR under the paper's rule), and
-per variant the ROC AUC of inside against outside over all steps and the best rule with at most
-0, 2 and 4 false STOPs.
+Prints the ceiling (episodes that enter the region: the run's SR under the paper's rule), how
+many of them the navigator's detector never puts at 0.93 inside the region, how many steps are
+escape walks (and how many escapes start near the goal), and per variant the ROC AUC of inside
+against outside over all steps and the best rule with at most 0, 2 and 4 false STOPs.
 """
 
 from __future__ import annotations
@@ -204,6 +205,16 @@ def score(args, nav) -> None:
     entered = sum(i.any() for i in insides)
     print(f"{len(files)} episodes recorded without STOP; {entered} enter the goal's success region (the ceiling "
           f"of any STOP: SR {100 * entered / len(files):.1f} % under the paper's rule)\n")
+    quiet = [float(p[i].max()) for p, i in zip(signals["navigator"], insides, strict=True) if i.any() and p[i].max() < 0.93]
+    escape = np.concatenate([m == "escape" for m in modes])
+    starts = near = 0
+    for m, inside in zip(modes, insides, strict=True):
+        for t in np.flatnonzero((m == "escape") & np.r_[True, m[:-1] != "escape"]):
+            starts, near = starts + 1, near + bool(inside[max(0, t - 24):t].any())
+    print(f"Of the {entered} episodes that enter the region, {len(quiet)} never put the navigator's detector at 0.93 "
+          f"inside it (their highest there: {min(quiet, default=0):.2f}-{max(quiet, default=0):.2f}). Escape walks: "
+          f"{100 * escape.mean():.1f} % of the {len(escape)} steps; {starts} escapes start, {near} of them with the "
+          "robot inside the region in the 24 steps before.\n")
     print("| detector | ROC AUC, inside vs outside | " + " | ".join(f"best rule, <= {m} false STOPs" for m in MAX_FALSE) + " |")
     print("|---|---|" + "---|" * len(MAX_FALSE))
     every_inside = np.concatenate(insides)
