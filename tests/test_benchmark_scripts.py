@@ -532,3 +532,10 @@ def test_goal_detectors_refuses_a_run_folder_that_was_never_recorded(tiny, tiny_
     (tmp_path / "empty").mkdir()
     out = run_script("goal_detectors.py", "score", tiny_place_model, root, tmp_path / "empty")
     assert_one_line_error(out, "holds no recorded episodes")
+    (tmp_path / "empty" / "a.npz").write_bytes(b"not a recording")
+    out = run_script("goal_detectors.py", "score", tiny_place_model, root, tmp_path / "empty")
+    assert_one_line_error(out, "not an episode recorded by `record`")
+    (tmp_path / "file").write_text("x")
+    out = run_script("goal_detectors.py", "record", tiny_place_model, root, tmp_path / "file")
+    assert_one_line_error(out, "is a file, not a run folder")
+    assert (tmp_path / "file").read_text() == "x"

@@ -41,6 +41,10 @@ from pathlib import Path
 
 import numpy as np
 
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from stop_rules import in_a_row  # noqa: E402 - sibling probes
+from view_retrieval import centred_unit, feature_maps  # noqa: E402
+
 THRESHOLDS = (0.7, 0.8, 0.85, 0.9, 0.93, 0.95, 0.97, 0.98, 0.99)
 RUNS = (1, 2, 3, 4)
 MAX_FALSE = (0, 2, 4)
@@ -50,12 +54,10 @@ GOAL_MODES = ("goal_node", "face_goal", "approach")
 def first_fire(p: np.ndarray, threshold: float, k: int, allowed: np.ndarray | None = None) -> int | None:
     """The first step where ``p`` has been >= ``threshold`` on ``k`` views in a row (and
     ``allowed`` there, when given), or None."""
-    run = 0
-    for t, x in enumerate(p):
-        run = run + 1 if x >= threshold else 0
-        if run >= k and (allowed is None or allowed[t]):
-            return t
-    return None
+    fires = in_a_row(np.asarray(p) >= threshold, k)
+    if allowed is not None:
+        fires &= allowed
+    return int(np.argmax(fires)) if fires.any() else None
 
 
 def score_rule(signals, insides, threshold: float, k: int, allowed=None) -> tuple[int, int]:
@@ -90,22 +92,6 @@ def window_features(maps):
     return whole, torch.stack(windows, 1)
 
 
-def feature_maps(encoder, small):
-    """The frozen encoder's feature maps (N, C, h, w) of (N, 3, S, S) uint8 views, before its global pooling."""
-    import torch
-
-    if not hasattr(encoder.backbone, "forward_features"):
-        raise ValueError(f"encoder {encoder.name} has no feature map to pool windows of (a timm model is needed)")
-    out = []
-    with torch.no_grad():
-        for i in range(0, len(small), 64):
-            x = (torch.as_tensor(small[i:i + 64]).float() / 255.0 - encoder.mean) / encoder.std
-            if encoder.channels_last:
-                x = x.contiguous(memory_format=torch.channels_last)
-            out.append(encoder.backbone.forward_features(x).float())
-    return torch.cat(out)
-
-
 def record(args, nav) -> None:
     import imageio.v3 as iio
 
@@ -125,10 +111,11 @@ def record(args, nav) -> None:
         if sim is None:
             sim = make_simulator(scene.backend, scene.simulator_config)
         sim.load_scene(get_backend(scene.backend).scene(scene.scene_id))
-        labels = scene.labels("dis")
+        labels, frames = scene.labels("dis"), scene.frames()
+        frames.flags.writeable = False  # hashed once by the navigator, not at every reset
         for ep in episodes:
             goal = np.asarray(iio.imread(ep.goal_image))[..., :3]
-            nav.reset(scene.frames(), goal, labels.actions, context_static=labels.static)
+            nav.reset(frames, goal, labels.actions, context_static=labels.static)
             obs = sim.reset(Pose(*ep.start))
             small, inside, detect = [], [], []
             for _ in range(args.max_steps):
@@ -149,10 +136,7 @@ def record(args, nav) -> None:
 
 
 def score(args, nav) -> None:
-    import torch
-
     from nolo.data.dataset import Dataset
-    from nolo.model.encoders import resize_frames
     from nolo.navigation.navigator import fit_goal_detector, goal_views
 
     files = sorted(Path(args.run_dir).glob("*.npz"))
@@ -160,26 +144,33 @@ def score(args, nav) -> None:
         raise ValueError(f"{args.run_dir} holds no recorded episodes: run `record` first")
     scenes = {s.scene_id: s for s in Dataset(args.dataset).scenes(family=args.family, split=args.split)}
     signals: dict[str, list[np.ndarray]] = {}
-    insides, modes, prepared = [], [], {}
+    insides, modes, video = [], [], None  # video: (scene id, frames, node windows, their mean)
+    size = nav.mcfg.image_size
 
     def unit(x, mean):
-        return torch.nn.functional.normalize(x - mean, dim=-1).numpy()
+        return centred_unit(x, mean).numpy()
 
     def prob(det, u):
         return 1.0 / (1.0 + np.exp(-(u @ det[0] + det[1])))
 
     for f in files:
-        e = np.load(f)
-        sid = str(e["scene"])
+        try:
+            e = dict(np.load(f))
+            sid = str(e["scene"])
+            small, inside, detect = e["small"], e["inside"].astype(bool), e["detect"]
+        except (OSError, ValueError, KeyError) as exc:
+            raise ValueError(f"{f}: not an episode recorded by `record` ({exc})") from None
         if sid not in scenes:
             raise ValueError(f"{f.name}: scene {sid} is not in {args.dataset}'s {args.family} {args.split} scenes")
-        scene, labels = scenes[sid], scenes[sid].labels("dis")
-        nav.prepare(scene.frames(), labels.actions, labels.static)
-        if sid not in prepared:  # the video's node windows, centred on their own mean
-            nodes = nav.map["graph"].frames
-            _, win = window_features(feature_maps(nav.encoder, resize_frames(scene.frames()[nodes], nav.mcfg.image_size)))
-            prepared[sid] = (win, win.reshape(-1, win.shape[-1]).mean(0))
-        win, win_mean = prepared[sid]
+        labels = scenes[sid].labels("dis")
+        if video is None or video[0] != sid:  # files come sorted, a scene's episodes together
+            frames = scenes[sid].frames()
+            frames.flags.writeable = False
+            nav.prepare(frames, labels.actions, labels.static)
+            _, win = window_features(feature_maps(nav.encoder, frames[nav.map["graph"].frames], size))
+            video = (sid, frames, win, win.reshape(-1, win.shape[-1]).mean(0))  # windows centred on their own mean
+        _, frames, win, win_mean = video
+        nav.prepare(frames, labels.actions, labels.static)  # the map, from the navigator's cache
         nav.locate_goal(e["goal"])
         node_unit, mean = nav.map["unit"].numpy(), nav.map["mean"]
         cos = node_unit @ nav.goal_unit.numpy()
@@ -188,14 +179,14 @@ def score(args, nav) -> None:
         pos = unit(nav._features(views), mean)
         navigator = fit_goal_detector(pos[:33], node_unit[far])
         with_windows = fit_goal_detector(pos[:33], np.concatenate([node_unit[far], unit(win[far], win_mean).reshape(-1, pos.shape[1])]))
-        whole, step_windows = window_features(feature_maps(nav.encoder, e["small"]))
+        whole, step_windows = window_features(feature_maps(nav.encoder, small.transpose(0, 2, 3, 1), size))
         step_unit, step_win = unit(whole, mean), unit(step_windows, win_mean)
-        signals.setdefault("navigator", []).append(e["detect"])
+        signals.setdefault("navigator", []).append(detect)
         signals.setdefault("96 views", []).append(prob(fit_goal_detector(pos, node_unit[far]), step_unit))
         signals.setdefault("windows", []).append(np.maximum(prob(navigator, step_unit), prob(navigator, step_win).max(1)))
         signals.setdefault("windows, window negatives", []).append(
             np.maximum(prob(with_windows, step_unit), prob(with_windows, step_win).max(1)))
-        insides.append(e["inside"].astype(bool))
+        insides.append(inside)
         modes.append(np.array([str(m) for m in e["modes"]]))
         print(f"{f.stem} scored", file=sys.stderr)
     from sklearn.metrics import roc_auc_score
@@ -246,6 +237,8 @@ def main(argv: list[str] | None = None) -> int:
         ap.error(f"dataset folder not found: {args.dataset}")
     if args.episodes < 1 or args.max_steps < 1:
         ap.error("--episodes and --max-steps must be >= 1")
+    if args.command == "record" and Path(args.run_dir).exists() and not Path(args.run_dir).is_dir():
+        ap.error(f"{args.run_dir} is a file, not a run folder")
     if args.command == "score" and not Path(args.run_dir).is_dir():
         ap.error(f"run folder not found: {args.run_dir} (run `record` first)")
     import torch
