@@ -890,3 +890,66 @@ def test_the_label_file_records_what_the_second_stage_did(monkeypatch):
     assert off.info["calibration"]["self_training_relabelled"] == 0
     assert int((off.actions != labels.actions).sum()) == cal["self_training_relabelled"]
     np.testing.assert_array_equal(off.confidence, labels.confidence)
+
+
+def test_the_decision_weighs_the_warp_alone_beside_the_flow(monkeypatch):
+    # Three pairs. After the flow, the first fits left a little better than right (the flow
+    # patched left up and spoiled right, as on a codec's blocks); on the warp alone right fits far
+    # better: it is a right turn. The second is a left turn both ways, the third forward both
+    # ways. Without the warp alone (weight 0) the first stays left.
+    import nolo.labeling.rule as rule
+
+    class Scorer:  # flow residuals with refine, warp-alone residuals without
+        flow = {0: [2.0, 1.0, 1.1], 1: [2.0, 1.0, 1.8], 2: [1.0, 2.0, 2.0]}
+        warp = {0: [2.0, 2.0, 1.0], 1: [2.2, 1.0, 2.0], 2: [1.0, 2.0, 2.2]}
+
+        def errors(self, state, hyps, refine=True):
+            assert not refine and len(hyps) == len(rule.FORWARD_ZOOMS) + 2
+            fwd, left, right = self.warp[state]
+            return np.array([fwd + 0.5, fwd, fwd + 1.0, left, right])
+
+    states, static = [0, 1, 2], np.zeros(3, bool)
+    flow = np.array([Scorer.flow[t] for t in states])
+    warp = rule.warp_alone(Scorer(), states, {}, [("shift", 0.2), ("shift", -0.2)], states)
+    assert warp == pytest.approx(np.array([Scorer.warp[t] for t in states]))
+    evidence, weight = rule.with_warp_alone(flow, warp, static)
+    assert weight == pytest.approx(rule.FLOW_FREE_WEIGHT)  # both medians of the best are 1.0
+    actions, _, _ = rule.decide(evidence, static)
+    assert actions.tolist() == [Action.TURN_RIGHT, Action.TURN_LEFT, Action.MOVE_FORWARD]
+    assert rule.decide(flow, static)[0].tolist() == [Action.TURN_LEFT, Action.TURN_LEFT, Action.MOVE_FORWARD]
+    monkeypatch.setattr(rule, "FLOW_FREE_WEIGHT", 0.0)
+    evidence, weight = rule.with_warp_alone(flow, warp, static)
+    assert weight == 0.0 and rule.decide(evidence, static)[0][0] == Action.TURN_LEFT
+
+
+def test_a_label_file_records_the_weight_of_the_warp_alone(walk85):
+    labels = label_video(walk85[0])
+    cal = labels.info["calibration"]
+    assert cal["warp_weight"] > 0
+    assert (labels.actions == walk85[1]).mean() >= 0.95
+
+
+def test_whether_a_video_slides_is_measured_on_the_flow_s_own_labels(monkeypatch):
+    # 40 turn-labelled pairs after the flow, of which 2 + 10 pass a slide test: the video slides.
+    # The decision (flow and warp alone) labels 8 of the mild ones forward already, which alone
+    # would leave 2 + 2 of 32 and switch the milder tests off; measured on the flow's own labels
+    # the video still slides, and the two mild turns left become forward.
+    import nolo.labeling.rule as rule
+
+    misfits = [0.8] * 2 + [0.3] * 10 + [0.2] * 28
+    flow_actions, confidence, errors, turn_flows = _turns_with_misfit(misfits)
+    monkeypatch.setattr(rule, "forward_share", lambda scorer, state, flow, zoom: 0.5)
+
+    def run(share_from):
+        actions = flow_actions.copy()
+        actions[4:12] = Action.MOVE_FORWARD
+        info = rule.relabel_slides(actions, confidence.copy(), errors, 0.5, turn_flows, 48, 48, scorer=None,
+                                   states=[None] * len(misfits), best_zoom=np.ones(len(misfits)),
+                                   share_from=share_from)
+        return info, actions
+
+    info, actions = run(None)
+    assert info["slide_share"] == pytest.approx(4 / 32) and (actions[2:4] == Action.TURN_LEFT).all()
+    info, actions = run((flow_actions, errors))
+    assert info["slide_share"] == pytest.approx(12 / 40) and (actions[:12] == Action.MOVE_FORWARD).all()
+    assert (actions[12:] == Action.TURN_LEFT).all()

@@ -133,6 +133,13 @@ SELF_PROB = 0.8
 SELF_MARGIN_CLIP = 2.0
 SELF_CONTEXT = 2
 SELF_MIN_CLASS = 5  # confident pairs of every action needed to fit it
+# The decision's evidence per hypothesis (`with_warp_alone`): the residual after the flow plus
+# FLOW_FREE_WEIGHT times the residual of the warp alone (no flow), in the flow residual's units
+# (scaled by the ratio of the two's medians over the video's moving pairs). The flow can patch up
+# a wrong hypothesis, or spoil the right one (a codec's blocks, a plain wall: DIS finds a
+# sideways shift at the centre, which the centre term then penalises), and the warp alone cannot
+# follow a small extra motion (drift, bob, half steps): each checks the other. 0 switches it off.
+FLOW_FREE_WEIGHT = 1.0
 # A blocked forward move leaves the frame unchanged; trying forward again stays blocked, so the
 # moving pair after it is a turn. A video follows that pattern (a collector's walk, a robot that
 # turns when it bumps) when at least BLOCK_TURN_SHARE of the confident moving pairs right after
@@ -761,7 +768,7 @@ def relabel_residues(scorer, states: list, actions: np.ndarray, confidence: np.n
         e = scorer.errors(states[t], hyps, refine=False)
         if not np.isfinite(e).any():
             continue
-        r = scorer.errors(states[t], [hyps[int(np.nanargmin(e))]])[0]
+        r = scorer.errors(states[t], [hyps[int(np.nanargmin(e))]])[0] + calib.get("warp_weight", 0.0) * float(np.nanmin(e))
         if np.isfinite(r) and r < np.nanmin(errors[t, 1:]):
             errors[t, 0] = min(errors[t, 0], r) if np.isfinite(errors[t, 0]) else r
             actions[t] = Action.MOVE_FORWARD
@@ -910,6 +917,12 @@ def _label_pairs(frames: list[np.ndarray], scorer, static_frames: list[np.ndarra
 
     moving = [t for t in range(n) if not static[t]]
     score(moving)
+    # a dense flow's residual gets the warp alone beside it (keypoint matching has no flow to add)
+    flow_free = FLOW_FREE_WEIGHT > 0 and turns is not None and isinstance(scorer, DenseScorer)
+    if flow_free:
+        flow_errors = errors.copy()
+        warp_errors = warp_alone(scorer, states, turn_flows, turns, moving)
+        errors[:], calib["warp_weight"] = with_warp_alone(flow_errors, warp_errors, static)
     actions, confidence, tau = decide(errors, static)
     if turns is not None and not calib.get("momentum_residue"):
         # Momentum the calibration did not see (its residues were not among the candidates, or
@@ -921,13 +934,22 @@ def _label_pairs(frames: list[np.ndarray], scorer, static_frames: list[np.ndarra
             calib["momentum_residue"] = residue["residue"]
             split = math.sqrt(residue["residue"] * calib["turn_shift"])
             calib["turn_range"] = [round(split, 4), CALIB_SHIFTS[1]]
+            if flow_free:
+                errors[:] = flow_errors
             score(moving)
+            if flow_free:
+                flow_errors = errors.copy()
+                warp_errors = warp_alone(scorer, states, turn_flows, turns, moving)
+                errors[:], calib["warp_weight"] = with_warp_alone(flow_errors, warp_errors, static)
             actions, confidence, tau = decide(errors, static)
     if calib.get("momentum_residue"):
         calib.update(relabel_residues(scorer, states, actions, confidence, errors, tau, calib, width))
     if turns is not None:
+        own = None
+        if flow_free:
+            own = (decide(flow_errors, static)[0], flow_errors)
         calib.update(relabel_slides(actions, confidence, errors, tau, turn_flows, width, frames[0].shape[0],
-                                    scorer=scorer, states=states, best_zoom=best_zoom))
+                                    scorer=scorer, states=states, best_zoom=best_zoom, share_from=own))
         repeated = np.array([float(np.count_nonzero(small[t] == small[t + 1])) / small[t].size for t in range(n)])
         calib.update(relabel_after_blocks(actions, confidence, errors, static, tau, repeated))
         calib["frozen_run_turns_flipped"] = run_turn_directions(scorer, states, actions, confidence, errors, static,
@@ -945,6 +967,42 @@ def _label_pairs(frames: list[np.ndarray], scorer, static_frames: list[np.ndarra
 
 
 HYPOTHESIS_ACTIONS = np.array([Action.MOVE_FORWARD, Action.TURN_LEFT, Action.TURN_RIGHT], dtype=np.int64)
+
+
+def warp_alone(scorer, states: list, turn_flows: dict, turns: list, moving: list[int]) -> np.ndarray:
+    """(N, 3) residuals of forward (the best of FORWARD_ZOOMS) and the pair's left and right turn
+    hypotheses on the warp alone, without the flow; nan where not scored."""
+    out = np.full((len(states), 3), np.nan)
+    zooms = [("zoom", z) for z in FORWARD_ZOOMS]
+    for t in moving:
+        if states[t] is None:
+            continue
+        hyps = turn_flows[t][0] if t in turn_flows else turns
+        e = scorer.errors(states[t], [*zooms, *hyps], refine=False)
+        f = e[:len(zooms)]
+        out[t, 0] = np.nanmin(f) if np.isfinite(f).any() else np.nan
+        out[t, 1:] = e[len(zooms):]
+    return out
+
+
+def with_warp_alone(flow_errors: np.ndarray, warp_errors: np.ndarray, static: np.ndarray) -> tuple[np.ndarray, float]:
+    """The decision's evidence: the residual after the flow plus FLOW_FREE_WEIGHT times the
+    residual of the warp alone, scaled to the flow's units by the ratio of the two's medians of the
+    best hypothesis over the moving pairs. Where the warp alone could not score a hypothesis the
+    flow's residual stands alone (scaled as if the warp alone matched it)."""
+    out = flow_errors.copy()
+    ef = np.where(np.isfinite(flow_errors), flow_errors, np.inf).min(axis=1)
+    ew = np.where(np.isfinite(warp_errors), warp_errors, np.inf).min(axis=1)
+    both = ~static & np.isfinite(ef) & np.isfinite(ew)
+    if not both.any():
+        return out, 0.0
+    scale = float(np.median(ef[both])) / max(float(np.median(ew[both])), 1e-9)
+    w = round(FLOW_FREE_WEIGHT * scale, 6)
+    ok = np.isfinite(flow_errors) & np.isfinite(warp_errors)
+    out[ok] = flow_errors[ok] + w * warp_errors[ok]
+    alone = np.isfinite(flow_errors) & ~np.isfinite(warp_errors)
+    out[alone] = flow_errors[alone] * (1.0 + FLOW_FREE_WEIGHT)
+    return out, w
 
 
 def hypothesis_weights(errors: np.ndarray, tau: float) -> np.ndarray:
@@ -1054,6 +1112,8 @@ def run_turn_directions(scorer, states: list, actions: np.ndarray, confidence: n
             e = scorer.errors(states[q], [make(s), make(-s)]) if s is not None else np.full(2, np.nan)
             if not np.isfinite(e).all():
                 break
+            if calib.get("warp_weight"):
+                e = e + calib["warp_weight"] * scorer.errors(states[q], [make(s), make(-s)], refine=False)
             total += e
         if not np.isfinite(total).all():
             continue
@@ -1177,7 +1237,8 @@ def forward_share(scorer, state, turn_flow: tuple, zoom: float) -> float:
 
 
 def relabel_slides(actions: np.ndarray, confidence: np.ndarray, errors: np.ndarray, tau: float, turn_flows: dict,
-                   width: int, height: int, scorer, states: list, best_zoom: np.ndarray) -> dict[str, Any]:
+                   width: int, height: int, scorer, states: list, best_zoom: np.ndarray,
+                   share_from: tuple[np.ndarray, np.ndarray] | None = None) -> dict[str, Any]:
     """Relabel, in place, the turns that moved with parallax as MoveForward (see SLIDE_ROTATION
     and SLIDE_LENS_RATIO).
 
@@ -1192,54 +1253,78 @@ def relabel_slides(actions: np.ndarray, confidence: np.ndarray, errors: np.ndarr
     which a free rotation polynomial fits and a wide lens's rotation cannot). These milder tests
     hold only in a video that slides (SLIDE_VIDEO_SHARE of its turns pass a test; recorded as
     ``slide_share``). A relabelled pair's confidence is the forward hypothesis's softmax weight:
-    it was a close call."""
-    turned = [t for t in turn_flows if actions[t] != Action.MOVE_FORWARD]
-    rot, lens = {}, {}
-    lens_cache: dict = {}
-    for t in turned:
-        k = int(actions[t]) - 1
+    it was a close call.
+
+    ``share_from``: (actions, errors) of the flow's own decision (see FLOW_FREE_WEIGHT): whether
+    the video slides is measured on the turns the flow's residuals label, a property of the video
+    that the decision's evidence should not move."""
+    rot_of, lens_of, lens_cache, shares = {}, {}, {}, {}
+
+    def fits(t: int, k: int) -> None:
+        if (t, k) in rot_of:
+            return
         hyps, flows = turn_flows[t]
         flow = flows[k]  # None where the hypothesis could not be scored
+        rot_of[(t, k)] = lens_of[(t, k)] = None
         if flow is not None:
             d = displacement(*hyps[k], flow[0], width, height)
-            rot[t] = parallax_fit(d, flow[1])["rot"] * 48.0 / width
+            rot_of[(t, k)] = parallax_fit(d, flow[1])["rot"] * 48.0 / width
             if hyps[k][0] == "yaw":
-                lens[t] = lens_rotation_residual(d, flow[1], hyps[k], width, height, lens_cache) * 48.0 / width
-    if len(rot) < 8:  # too few turns to say what a turn leaves
+                lens_of[(t, k)] = lens_rotation_residual(d, flow[1], hyps[k], width, height, lens_cache) * 48.0 / width
+
+    def share(t: int, k: int) -> float:  # computed once, when a test needs it
+        if (t, k) not in shares:
+            shares[(t, k)] = forward_share(scorer, states[t], turn_flows[t][1][k], float(best_zoom[t]))
+        return shares[(t, k)]
+
+    def classify(acts: np.ndarray, errs: np.ndarray):
+        rot, lens = {}, {}
+        for t in turn_flows:
+            if acts[t] == Action.MOVE_FORWARD:
+                continue
+            k = int(acts[t]) - 1
+            fits(t, k)
+            if rot_of[(t, k)] is not None:
+                rot[t] = rot_of[(t, k)]
+                if lens_of[(t, k)] is not None:
+                    lens[t] = lens_of[(t, k)]
+        if len(rot) < 8:  # too few turns to say what a turn leaves
+            return None
+        median = float(np.nanmedian(list(rot.values())))
+        lens_median = float(np.nanmedian(list(lens.values()))) if lens else float("nan")
+        strict, mild = [], []  # the plain rotation misfit with forward a close second; the milder tests
+        for t, r in rot.items():
+            m = lens.get(t, float("nan"))
+            k = int(acts[t]) - 1
+            # a motion far from any rotation of the lens may have forward a more distant second
+            strong = m > SLIDE_LENS_RATIO * r and m > SLIDE_LENS_STRONG * lens_median
+            close = errs[t, 0] < SLIDE_FORWARD * errs[t, int(acts[t])]
+            if not close and not (strong and errs[t, 0] < SLIDE_FORWARD_STRONG * errs[t, int(acts[t])]):
+                continue  # forward motion is no close second
+            if close and r > SLIDE_ROTATION * median:
+                strict.append(t)
+            elif r > SLIDE_ROTATION * median or (r > SLIDE_SHARE_ROTATION * median and share(t, k) > SLIDE_SHARE):
+                mild.append(t)
+            elif m > SLIDE_LENS_RATIO * r and (m > SLIDE_LENS_ROTATION * lens_median or (
+                    m > SLIDE_SHARE_ROTATION * lens_median and share(t, k) > SLIDE_SHARE)):
+                mild.append(t)
+        return median, lens_median, bool(lens), strict, mild, (len(strict) + len(mild)) / len(rot)
+
+    got = classify(actions, errors)
+    if got is None:
         return {"slides_relabelled": 0}
-    median = float(np.nanmedian(list(rot.values())))
-    lens_median = float(np.nanmedian(list(lens.values()))) if lens else float("nan")
-    shares: dict[int, float] = {}
-
-    def share(t: int) -> float:  # computed once, when a test needs it
-        if t not in shares:
-            shares[t] = forward_share(scorer, states[t], turn_flows[t][1][int(actions[t]) - 1], float(best_zoom[t]))
-        return shares[t]
-
-    strict, mild = [], []  # the plain rotation misfit with forward a close second; the milder tests
-    for t, r in rot.items():
-        m = lens.get(t, float("nan"))
-        # a motion far from any rotation of the lens may have forward a more distant second
-        strong = m > SLIDE_LENS_RATIO * r and m > SLIDE_LENS_STRONG * lens_median
-        close = errors[t, 0] < SLIDE_FORWARD * errors[t, int(actions[t])]
-        if not close and not (strong and errors[t, 0] < SLIDE_FORWARD_STRONG * errors[t, int(actions[t])]):
-            continue  # forward motion is no close second
-        if close and r > SLIDE_ROTATION * median:
-            strict.append(t)
-        elif r > SLIDE_ROTATION * median or (r > SLIDE_SHARE_ROTATION * median and share(t) > SLIDE_SHARE):
-            mild.append(t)
-        elif m > SLIDE_LENS_RATIO * r and (m > SLIDE_LENS_ROTATION * lens_median or (
-                m > SLIDE_SHARE_ROTATION * lens_median and share(t) > SLIDE_SHARE)):
-            mild.append(t)
+    median, lens_median, has_lens, strict, mild, video_share = got
+    if share_from is not None:
+        own = classify(*share_from)
+        video_share = own[5] if own is not None else video_share
     # The milder tests only where the video slides (see SLIDE_VIDEO_SHARE).
-    video_share = (len(strict) + len(mild)) / len(rot)
     slid = strict + mild if video_share >= SLIDE_VIDEO_SHARE else strict
     for t in slid:
         actions[t] = Action.MOVE_FORWARD
         confidence[t] = float(hypothesis_weights(errors[t], tau)[0])
     out = {"turn_rotation_residual": round(median, 4), "slide_share": round(video_share, 4),
            "slides_relabelled": len(slid)}
-    if lens:
+    if has_lens:
         out["turn_lens_residual"] = round(lens_median, 4)
     return out
 
