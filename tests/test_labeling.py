@@ -953,3 +953,40 @@ def test_whether_a_video_slides_is_measured_on_the_flow_s_own_labels(monkeypatch
     info, actions = run((flow_actions, errors))
     assert info["slide_share"] == pytest.approx(12 / 40) and (actions[:12] == Action.MOVE_FORWARD).all()
     assert (actions[12:] == Action.TURN_LEFT).all()
+
+
+@pytest.mark.parametrize("case", ["slides", "no_slides", "sizes_vary"])
+def test_in_a_video_that_slides_a_turn_of_the_wrong_size_that_forward_explains_is_a_slide(case, monkeypatch):
+    # 40 unsure left turns of a video whose calibrated turn moves the centre by 0.3 W; 2 + 10 of
+    # them pass the rotation-misfit tests, so the video slides (2 + 2 of 40: it does not). Of the
+    # clean ones, pair 12 lines up best (on the warp alone) at 1.6x the turn and forward explains
+    # it about as well: a slide along a wall. Pair 13 lines up at 1.6x too, but forward is 3x
+    # worse: a turn taken while gliding. Pair 14 lines up at the video's turn. Only pair 12 becomes
+    # forward, and only in a video that slides and whose turns are of one size.
+    import nolo.labeling.rule as rule
+
+    mild = 2 if case == "no_slides" else 10
+    misfits = [0.8] * 2 + [0.3] * mild + [0.2] * (38 - mild)
+    actions, confidence, errors, turn_flows = _turns_with_misfit(misfits)
+    monkeypatch.setattr(rule, "forward_share", lambda scorer, state, flow, zoom: 0.5)
+    size = {t: 0.3 for t in range(len(misfits))}
+    forward = {t: 5.0 for t in range(len(misfits))}
+    size[12], forward[12] = 0.48, 1.2
+    size[13], forward[13] = 0.48, 3.0
+    forward[14] = 1.2
+
+    class Scorer:  # warp-alone residuals: turns best at the pair's size (residual 1), forward as set
+        def errors(self, state, hyps, refine=True):
+            assert not refine
+            return np.array([forward[state] if kind == "zoom" else 1.0 + abs(abs(p) - size[state]) * 10 for kind, p in hyps])
+
+    calib = {"turn_shift": 0.3, "turn_model": "shift"}
+    if case == "sizes_vary":
+        calib["turn_range"] = [0.2, 0.8]
+    info = rule.relabel_slides(actions, confidence, errors, 0.5, turn_flows, 48, 48, scorer=Scorer(),
+                               states=list(range(len(misfits))), best_zoom=np.ones(len(misfits)), calib=calib)
+    if case == "slides":
+        assert info["slides_by_size"] == 1 and actions[12] == Action.MOVE_FORWARD
+    else:
+        assert info.get("slides_by_size", 0) == 0 and actions[12] == Action.TURN_LEFT
+    assert (actions[13:] == Action.TURN_LEFT).all()

@@ -109,6 +109,14 @@ SLIDE_FORWARD_STRONG = 2.5
 # camera off the turning axis, a codec's blocks, blur, noise; MuJoCo 0.05-0.16, H.264 crf 42
 # 0.02-0.13, the houses at most 0.02).
 SLIDE_VIDEO_SHARE = 0.15
+# In a video that slides, a turn label under SLIDE_SIZE_SURE whose best turn of its sign on the warp
+# alone is outside SLIDE_SIZE_BAND times the calibrated turn is a slide (a turn of the video's size
+# lines its frames up; a slide along a wall moves the view by what its distance to the wall says).
+SLIDE_SIZE_SURE = 0.8
+SLIDE_SIZE_BAND = (0.8, 1.25)
+# ... and where forward (its best zoom), on the warp alone too, is within SLIDE_SIZE_FORWARD times
+# that best turn: a turn taken while gliding is still a clear rotation, of a shifted size.
+SLIDE_SIZE_FORWARD = 2.0
 # The other way round: an unsure forward label (under TURN_SHARE_SURE) whose changed, textured
 # pixels the better turn explains for all but FORWARD_SHARE_MAX of them is that turn (a turn in front of a
 # plain wall, where the pixels that did not change, or changed little, favour forward), in a video
@@ -949,7 +957,8 @@ def _label_pairs(frames: list[np.ndarray], scorer, static_frames: list[np.ndarra
         if flow_free:
             own = (decide(flow_errors, static)[0], flow_errors)
         calib.update(relabel_slides(actions, confidence, errors, tau, turn_flows, width, frames[0].shape[0],
-                                    scorer=scorer, states=states, best_zoom=best_zoom, share_from=own))
+                                    scorer=scorer, states=states, best_zoom=best_zoom, share_from=own,
+                                    calib=calib))
         repeated = np.array([float(np.count_nonzero(small[t] == small[t + 1])) / small[t].size for t in range(n)])
         calib.update(relabel_after_blocks(actions, confidence, errors, static, tau, repeated))
         calib["frozen_run_turns_flipped"] = run_turn_directions(scorer, states, actions, confidence, errors, static,
@@ -1238,7 +1247,8 @@ def forward_share(scorer, state, turn_flow: tuple, zoom: float) -> float:
 
 def relabel_slides(actions: np.ndarray, confidence: np.ndarray, errors: np.ndarray, tau: float, turn_flows: dict,
                    width: int, height: int, scorer, states: list, best_zoom: np.ndarray,
-                   share_from: tuple[np.ndarray, np.ndarray] | None = None) -> dict[str, Any]:
+                   share_from: tuple[np.ndarray, np.ndarray] | None = None,
+                   calib: dict[str, Any] | None = None) -> dict[str, Any]:
     """Relabel, in place, the turns that moved with parallax as MoveForward (see SLIDE_ROTATION
     and SLIDE_LENS_RATIO).
 
@@ -1254,6 +1264,10 @@ def relabel_slides(actions: np.ndarray, confidence: np.ndarray, errors: np.ndarr
     hold only in a video that slides (SLIDE_VIDEO_SHARE of its turns pass a test; recorded as
     ``slide_share``). A relabelled pair's confidence is the forward hypothesis's softmax weight:
     it was a close call.
+
+    In a video that slides and whose turns are of one size (``calib`` without ``turn_range``), an
+    unsure turn whose best size on the warp alone is not the video's turn, and that forward explains
+    about as well, is a slide too (SLIDE_SIZE_BAND, SLIDE_SIZE_FORWARD; ``slides_by_size``).
 
     ``share_from``: (actions, errors) of the flow's own decision (see FLOW_FREE_WEIGHT): whether
     the video slides is measured on the turns the flow's residuals label, a property of the video
@@ -1319,14 +1333,43 @@ def relabel_slides(actions: np.ndarray, confidence: np.ndarray, errors: np.ndarr
         video_share = own[5] if own is not None else video_share
     # The milder tests only where the video slides (see SLIDE_VIDEO_SHARE).
     slid = strict + mild if video_share >= SLIDE_VIDEO_SHARE else strict
+    sized = []
+    if video_share >= SLIDE_VIDEO_SHARE and calib is not None and SLIDE_SIZE_SURE > 0 and not calib.get("turn_range"):
+        done = set(slid)
+        for t in turn_flows:
+            if actions[t] == Action.MOVE_FORWARD or t in done or confidence[t] >= SLIDE_SIZE_SURE or states[t] is None:
+                continue
+            k = int(actions[t])
+            if not errors[t, 0] < SLIDE_FORWARD_STRONG * errors[t, k]:
+                continue
+            size, e_size = best_turn_size(scorer, states[t], calib, width, 1.0 if k == 1 else -1.0)
+            if size is None or SLIDE_SIZE_BAND[0] <= size / calib["turn_shift"] <= SLIDE_SIZE_BAND[1]:
+                continue
+            e_fwd = scorer.errors(states[t], [("zoom", z) for z in FORWARD_ZOOMS], refine=False)
+            if np.isfinite(e_fwd).any() and np.nanmin(e_fwd) < SLIDE_SIZE_FORWARD * e_size:
+                sized.append(t)
+    slid = slid + sized
     for t in slid:
         actions[t] = Action.MOVE_FORWARD
         confidence[t] = float(hypothesis_weights(errors[t], tau)[0])
     out = {"turn_rotation_residual": round(median, 4), "slide_share": round(video_share, 4),
-           "slides_relabelled": len(slid)}
+           "slides_relabelled": len(slid), "slides_by_size": len(sized)}
     if has_lens:
         out["turn_lens_residual"] = round(lens_median, 4)
     return out
+
+
+def best_turn_size(scorer, state, calib: dict[str, Any], width: int, sign: float) -> tuple[float | None, float]:
+    """The centre shift (fraction of width, > 0) of the turn of one sign, in the video's turn model,
+    that lines a pair up best on the warp alone (a grid of one pixel over CALIB_SHIFTS), and its
+    residual. (None, nan) where no size leaves a shared view."""
+    shifts = np.arange(CALIB_SHIFTS[0], CALIB_SHIFTS[1] + 1e-9, 1.0 / width)
+    make = _turn_maker(calib)
+    e = scorer.errors(state, [make(sign * x) for x in shifts], refine=False)
+    if not np.isfinite(e).any():
+        return None, float("nan")
+    k = int(np.nanargmin(e))
+    return float(shifts[k]), float(e[k])
 
 
 def lens_rotation_residual(d: np.ndarray, ok: np.ndarray, hyp, width: int, height: int,
