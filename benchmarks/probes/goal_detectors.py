@@ -16,6 +16,9 @@ and is false otherwise. Variants:
 
 * `navigator`: the recorded `goal_detect` (the goal image and 32 views of it against the
   video's frames less the 3 % most like it; nolo.navigation.navigator.fit_goal_detector);
+* `walk's best K goal nodes` for K in 1, 3: the same refitted with the frames of the K best goal
+  nodes among the positives (and out of the negatives): the walk's own view where it passed
+  the goal, against the background the robot will see there;
 * `96 views`: the same with 96 views of the goal image;
 * `windows`: the navigator's detector applied to the whole view and to the four windows of
   3 x 3 cells of the encoder's 4 x 4 feature map (each centred on the video's mean window), the
@@ -49,6 +52,7 @@ THRESHOLDS = (0.7, 0.8, 0.85, 0.9, 0.93, 0.95, 0.97, 0.98, 0.99)
 RUNS = (1, 2, 3, 4)
 MAX_FALSE = (0, 2, 4)
 GOAL_MODES = ("goal_node", "face_goal", "approach")
+WALK_NODES = (1, 3)  # the best goal nodes whose frames join the positives
 
 
 def first_fire(p: np.ndarray, threshold: float, k: int, allowed: np.ndarray | None = None) -> int | None:
@@ -171,7 +175,7 @@ def score(args, nav) -> None:
             video = (sid, frames, win, win.reshape(-1, win.shape[-1]).mean(0))  # windows centred on their own mean
         _, frames, win, win_mean = video
         nav.prepare(frames, labels.actions, labels.static)  # the map, from the navigator's cache
-        nav.locate_goal(e["goal"])
+        goal_nodes, _ = nav.locate_goal(e["goal"])
         node_unit, mean = nav.map["unit"].numpy(), nav.map["mean"]
         cos = node_unit @ nav.goal_unit.numpy()
         far = cos < np.quantile(cos, 0.97)  # as the navigator: the frames most like the goal may show it
@@ -182,6 +186,11 @@ def score(args, nav) -> None:
         whole, step_windows = window_features(feature_maps(nav.encoder, small.transpose(0, 2, 3, 1), size))
         step_unit, step_win = unit(whole, mean), unit(step_windows, win_mean)
         signals.setdefault("navigator", []).append(detect)
+        for k in WALK_NODES:
+            walk = goal_nodes[:k]
+            rest = far & ~np.isin(np.arange(len(node_unit)), walk)
+            signals.setdefault(f"walk's best {k} goal nodes", []).append(
+                prob(fit_goal_detector(np.concatenate([pos[:33], node_unit[walk]]), node_unit[rest]), step_unit))
         signals.setdefault("96 views", []).append(prob(fit_goal_detector(pos, node_unit[far]), step_unit))
         signals.setdefault("windows", []).append(np.maximum(prob(navigator, step_unit), prob(navigator, step_win).max(1)))
         signals.setdefault("windows, window negatives", []).append(
