@@ -530,6 +530,7 @@ def test_goal_detectors_refuses_a_run_folder_that_was_never_recorded(tiny, tiny_
     out = run_script("goal_detectors.py", "score", tiny_place_model, root, tmp_path / "none")
     assert_one_line_error(out, "run folder not found")
     (tmp_path / "empty").mkdir()
+    (tmp_path / "empty" / ".ep.123.npz").write_bytes(b"")  # a recording cut off while being written
     out = run_script("goal_detectors.py", "score", tiny_place_model, root, tmp_path / "empty")
     assert_one_line_error(out, "holds no recorded episodes")
     (tmp_path / "empty" / "a.npz").write_bytes(b"not a recording")

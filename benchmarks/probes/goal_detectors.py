@@ -143,7 +143,8 @@ def score(args, nav) -> None:
     from nolo.data.dataset import Dataset
     from nolo.navigation.navigator import fit_goal_detector, goal_views
 
-    files = sorted(Path(args.run_dir).glob("*.npz"))
+    # `.EPISODE.PID.npz`: an episode `record` is writing, or was stopped while writing
+    files = sorted(f for f in Path(args.run_dir).glob("*.npz") if not f.name.startswith("."))
     if not files:
         raise ValueError(f"{args.run_dir} holds no recorded episodes: run `record` first")
     scenes = {s.scene_id: s for s in Dataset(args.dataset).scenes(family=args.family, split=args.split)}
