@@ -927,10 +927,15 @@ def _label_pairs(frames: list[np.ndarray], scorer, static_frames: list[np.ndarra
     score(moving)
     # a dense flow's residual gets the warp alone beside it (keypoint matching has no flow to add)
     flow_free = FLOW_FREE_WEIGHT > 0 and turns is not None and isinstance(scorer, DenseScorer)
+
+    def add_warp_alone() -> np.ndarray:
+        """The decision's evidence (`with_warp_alone`) into ``errors``; returns the flow's own residuals."""
+        flow = errors.copy()
+        errors[:], calib["warp_weight"] = with_warp_alone(flow, warp_alone(scorer, states, turn_flows, turns, moving), static)
+        return flow
+
     if flow_free:
-        flow_errors = errors.copy()
-        warp_errors = warp_alone(scorer, states, turn_flows, turns, moving)
-        errors[:], calib["warp_weight"] = with_warp_alone(flow_errors, warp_errors, static)
+        flow_errors = add_warp_alone()
     actions, confidence, tau = decide(errors, static)
     if turns is not None and not calib.get("momentum_residue"):
         # Momentum the calibration did not see (its residues were not among the candidates, or
@@ -946,9 +951,7 @@ def _label_pairs(frames: list[np.ndarray], scorer, static_frames: list[np.ndarra
                 errors[:] = flow_errors
             score(moving)
             if flow_free:
-                flow_errors = errors.copy()
-                warp_errors = warp_alone(scorer, states, turn_flows, turns, moving)
-                errors[:], calib["warp_weight"] = with_warp_alone(flow_errors, warp_errors, static)
+                flow_errors = add_warp_alone()
             actions, confidence, tau = decide(errors, static)
     if calib.get("momentum_residue"):
         calib.update(relabel_residues(scorer, states, actions, confidence, errors, tau, calib, width))
