@@ -535,8 +535,47 @@ def test_goal_detectors_refuses_a_run_folder_that_was_never_recorded(tiny, tiny_
     assert_one_line_error(out, "holds no recorded episodes")
     (tmp_path / "empty" / "a.npz").write_bytes(b"not a recording")
     out = run_script("goal_detectors.py", "score", tiny_place_model, root, tmp_path / "empty")
-    assert_one_line_error(out, "not an episode recorded by `record`")
+    assert_one_line_error(out, "not an episode recorded by `goal_detectors.py record`")
     (tmp_path / "file").write_text("x")
     out = run_script("goal_detectors.py", "record", tiny_place_model, root, tmp_path / "file")
     assert_one_line_error(out, "is a file, not a run folder")
     assert (tmp_path / "file").read_text() == "x"
+
+
+def test_goal_object_cuts_the_middle_object_out_and_pastes_it_onto_other_views():
+    import numpy as np
+
+    probe = load_probe("goal_object.py")
+    rng = np.random.default_rng(0)
+    goal = rng.integers(90, 160, (96, 96, 3)).astype(np.uint8)  # a grey, noisy room
+    goal[40:80, 35:60] = (220, 20, 20)  # a red box in the middle, standing low
+    mask = probe.object_mask(goal)
+    box = np.zeros((96, 96), bool)
+    box[40:80, 35:60] = True
+    assert mask[box].mean() > 0.9 and mask[~box].mean() < 0.05
+    backgrounds = np.full((3, 64, 64, 3), 30, np.uint8)  # another size than the goal image
+    views = probe.pasted_views(goal, mask, backgrounds, 8, seed=1)
+    assert views.shape == (8, 96, 96, 3)
+    assert np.array_equal(views, probe.pasted_views(goal, mask, backgrounds, 8, seed=1))
+    red = (views[..., 0] > 150) & (views[..., 1] < 80)
+    for view, r in zip(views, red, strict=True):
+        assert 0.02 < r.mean() < 0.3  # the box, somewhere, scaled; the rest is the background
+        assert (view[~r] <= 60).mean() > 0.95
+    assert len(probe.pasted_views(goal, np.zeros((96, 96), np.float32), backgrounds, 4)) == 0
+    # the descriptor averages the cells the mask covers: here the one cell of a 2 x 2 map
+    fmap = torch.arange(2 * 2 * 2, dtype=torch.float32).reshape(2, 2, 2)
+    corner = np.zeros((8, 8), np.float32)
+    corner[:4, 4:] = 1
+    d = probe.object_descriptor(fmap, corner, torch.zeros(2))
+    assert torch.allclose(d, torch.nn.functional.normalize(fmap[:, 0, 1], dim=0))
+
+
+def test_goal_object_refuses_a_missing_run_folder(tiny, tiny_place_model, tmp_path):
+    root, _ = tiny
+    out = run_script("goal_object.py", "stop", tiny_place_model, root)
+    assert_one_line_error(out, "run folder not found")
+    (tmp_path / "empty").mkdir()
+    out = run_script("goal_object.py", "stop", tiny_place_model, root, tmp_path / "empty")
+    assert_one_line_error(out, "holds no recorded episodes")
+    out = run_script("goal_object.py", "localise", tmp_path / "none.safetensors", root)
+    assert_one_line_error(out, "place model not found")

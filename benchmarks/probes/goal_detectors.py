@@ -74,10 +74,11 @@ def score_rule(signals, insides, threshold: float, k: int, allowed=None) -> tupl
     return ok, bad
 
 
-def best_rules(signals, insides, allowed=None) -> dict[int, tuple[int, int, float, int] | None]:
-    """Per false-STOP limit: (right, false, threshold, k) of the rule with the most right STOPs."""
+def best_rules(signals, insides, allowed=None, thresholds=None) -> dict[int, tuple[int, int, float, int] | None]:
+    """Per false-STOP limit: (right, false, threshold, k) of the rule with the most right STOPs,
+    over ``thresholds`` (default `THRESHOLDS`, for probabilities)."""
     best: dict[int, tuple[int, int, float, int] | None] = dict.fromkeys(MAX_FALSE)
-    for threshold in THRESHOLDS:
+    for threshold in THRESHOLDS if thresholds is None else thresholds:
         for k in RUNS:
             ok, bad = score_rule(signals, insides, threshold, k, allowed)
             for limit in MAX_FALSE:
@@ -139,15 +140,37 @@ def record(args, nav) -> None:
         sim.close()
 
 
-def score(args, nav) -> None:
+def recorded_episodes(args):
+    """The episodes of a `record` run, one at a time (sorted: a scene's episodes together), each
+    as (its file, its arrays, its scene)."""
     from nolo.data.dataset import Dataset
-    from nolo.navigation.navigator import fit_goal_detector, goal_views
 
     # `.EPISODE.PID.npz`: an episode `record` is writing, or was stopped while writing
     files = sorted(f for f in Path(args.run_dir).glob("*.npz") if not f.name.startswith("."))
     if not files:
-        raise ValueError(f"{args.run_dir} holds no recorded episodes: run `record` first")
+        raise ValueError(f"{args.run_dir} holds no recorded episodes: run `goal_detectors.py record` first")
     scenes = {s.scene_id: s for s in Dataset(args.dataset).scenes(family=args.family, split=args.split)}
+    for f in files:
+        try:
+            e = dict(np.load(f))
+            e["scene"], e["inside"] = str(e["scene"]), e["inside"].astype(bool)
+            e["small"], e["detect"], e["goal"]  # noqa: B018 - the fields every replay reads
+        except (OSError, ValueError, KeyError) as exc:
+            raise ValueError(f"{f}: not an episode recorded by `goal_detectors.py record` ({exc})") from None
+        if e["scene"] not in scenes:
+            raise ValueError(f"{f.name}: scene {e['scene']} is not in {args.dataset}'s {args.family} {args.split} scenes")
+        yield f, e, scenes[e["scene"]]
+
+
+def detector_prob(detector, unit: np.ndarray) -> np.ndarray:
+    """A goal detector's (`fit_goal_detector`) probability for centred unit features."""
+    return 1.0 / (1.0 + np.exp(-(unit @ detector[0] + detector[1])))
+
+
+def score(args, nav) -> None:
+    from nolo.navigation.navigator import fit_goal_detector, goal_views
+
+    files = []
     signals: dict[str, list[np.ndarray]] = {}
     insides, modes, video = [], [], None  # video: (scene id, frames, node windows, their mean)
     size = nav.mcfg.image_size
@@ -155,21 +178,12 @@ def score(args, nav) -> None:
     def unit(x, mean):
         return centred_unit(x, mean).numpy()
 
-    def prob(det, u):
-        return 1.0 / (1.0 + np.exp(-(u @ det[0] + det[1])))
-
-    for f in files:
-        try:
-            e = dict(np.load(f))
-            sid = str(e["scene"])
-            small, inside, detect = e["small"], e["inside"].astype(bool), e["detect"]
-        except (OSError, ValueError, KeyError) as exc:
-            raise ValueError(f"{f}: not an episode recorded by `record` ({exc})") from None
-        if sid not in scenes:
-            raise ValueError(f"{f.name}: scene {sid} is not in {args.dataset}'s {args.family} {args.split} scenes")
-        labels = scenes[sid].labels("dis")
+    for f, e, scene in recorded_episodes(args):
+        files.append(f)
+        sid, small, inside, detect = e["scene"], e["small"], e["inside"], e["detect"]
+        labels = scene.labels("dis")
         if video is None or video[0] != sid:  # files come sorted, a scene's episodes together
-            frames = scenes[sid].frames()
+            frames = scene.frames()
             frames.flags.writeable = False
             nav.prepare(frames, labels.actions, labels.static)
             _, win = window_features(feature_maps(nav.encoder, frames[nav.map["graph"].frames], size))
@@ -191,11 +205,11 @@ def score(args, nav) -> None:
             walk = goal_nodes[:k]
             rest = far & ~np.isin(np.arange(len(node_unit)), walk)
             signals.setdefault(f"walk's best {k} goal nodes", []).append(
-                prob(fit_goal_detector(np.concatenate([pos[:33], node_unit[walk]]), node_unit[rest]), step_unit))
-        signals.setdefault("96 views", []).append(prob(fit_goal_detector(pos, node_unit[far]), step_unit))
-        signals.setdefault("windows", []).append(np.maximum(prob(navigator, step_unit), prob(navigator, step_win).max(1)))
+                detector_prob(fit_goal_detector(np.concatenate([pos[:33], node_unit[walk]]), node_unit[rest]), step_unit))
+        signals.setdefault("96 views", []).append(detector_prob(fit_goal_detector(pos, node_unit[far]), step_unit))
+        signals.setdefault("windows", []).append(np.maximum(detector_prob(navigator, step_unit), detector_prob(navigator, step_win).max(1)))
         signals.setdefault("windows, window negatives", []).append(
-            np.maximum(prob(with_windows, step_unit), prob(with_windows, step_win).max(1)))
+            np.maximum(detector_prob(with_windows, step_unit), detector_prob(with_windows, step_win).max(1)))
         insides.append(inside)
         modes.append(np.array([str(m) for m in e["modes"]]))
         print(f"{f.stem} scored", file=sys.stderr)
@@ -251,18 +265,23 @@ def main(argv: list[str] | None = None) -> int:
         ap.error(f"{args.run_dir} is a file, not a run folder")
     if args.command == "score" and not Path(args.run_dir).is_dir():
         ap.error(f"run folder not found: {args.run_dir} (run `record` first)")
+    try:
+        (record if args.command == "record" else score)(args, replay_navigator(args.place_model, args.dataset))
+    except ValueError as exc:
+        ap.error(str(exc))
+    return 0
+
+
+def replay_navigator(place_model, dataset):
+    """NOLO-H as `record` runs it: one thread, STOP off, the goal detector on
+    (`goal_detector=32`), the dataset's feature cache."""
     import torch
 
     from nolo.navigation import HierarchicalNavigator
 
     torch.set_num_threads(1)
-    try:
-        nav = HierarchicalNavigator(args.place_model, stop_threshold=1.0, stop_cosine=2.0, goal_detector=32,
-                                    feature_cache=Path(args.dataset) / ".nolo_cache" / "navigator")
-        (record if args.command == "record" else score)(args, nav)
-    except ValueError as exc:
-        ap.error(str(exc))
-    return 0
+    return HierarchicalNavigator(place_model, stop_threshold=1.0, stop_cosine=2.0, goal_detector=32,
+                                 feature_cache=Path(dataset) / ".nolo_cache" / "navigator")
 
 
 if __name__ == "__main__":
