@@ -153,10 +153,12 @@ def recorded_episodes(args):
     for f in files:
         try:
             e = dict(np.load(f))
-            e["scene"], e["inside"] = str(e["scene"]), e["inside"].astype(bool)
-            e["small"], e["detect"], e["goal"]  # noqa: B018 - the fields every replay reads
-        except (OSError, ValueError, KeyError) as exc:
+        except (OSError, ValueError) as exc:
             raise ValueError(f"{f}: not an episode recorded by `goal_detectors.py record` ({exc})") from None
+        missing = sorted({"scene", "small", "inside", "detect", "modes", "goal"} - set(e))
+        if missing:
+            raise ValueError(f"{f}: not an episode recorded by `goal_detectors.py record` (no {', '.join(missing)})")
+        e["scene"], e["inside"] = str(e["scene"]), e["inside"].astype(bool)
         if e["scene"] not in scenes:
             raise ValueError(f"{f.name}: scene {e['scene']} is not in {args.dataset}'s {args.family} {args.split} scenes")
         yield f, e, scenes[e["scene"]]

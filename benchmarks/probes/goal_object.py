@@ -176,10 +176,10 @@ def stop(args, nav) -> None:
         pos = centred_unit(nav._features(np.concatenate([goal[None], goal_views(goal, 32)])), mean).numpy()
         views = small.transpose(0, 2, 3, 1)
         step_unit = centred_unit(nav._features(views), mean).numpy()
-        mask = object_mask(goal)
+        mask, backgrounds = object_mask(goal), frames[nodes[far]]  # the frames that do not show the goal
         signals.setdefault("navigator", []).append(detect)
         for k in PASTED:
-            extra = pasted_views(goal, mask, frames[nodes][far], k)
+            extra = pasted_views(goal, mask, backgrounds, k)
             more = centred_unit(nav._features(extra), mean).numpy() if len(extra) else pos[:0]
             signals.setdefault(f"pasted {k}", []).append(detector_prob(fit_goal_detector(np.concatenate([pos, more]), node_unit[far]), step_unit))
         obj = object_descriptor(feature_maps(nav.encoder, goal[None], args.size)[0], mask, cell_mean)
