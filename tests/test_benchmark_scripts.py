@@ -573,6 +573,8 @@ def test_goal_object_cuts_the_middle_object_out_and_pastes_it_onto_other_views()
 def test_goal_object_refuses_a_missing_run_folder(tiny, tiny_place_model, tmp_path):
     root, _ = tiny
     out = run_script("goal_object.py", "stop", tiny_place_model, root)
+    assert_one_line_error(out, "`stop` needs RUN_DIR")
+    out = run_script("goal_object.py", "stop", tiny_place_model, root, tmp_path / "none")
     assert_one_line_error(out, "run folder not found")
     (tmp_path / "empty").mkdir()
     out = run_script("goal_object.py", "stop", tiny_place_model, root, tmp_path / "empty")

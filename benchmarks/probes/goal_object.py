@@ -220,7 +220,9 @@ def main(argv: list[str] | None = None) -> int:
         ap.error(f"--size must be >= 32 pixels, got {args.size}")
     if args.max_scenes is not None and args.max_scenes < 1:
         ap.error(f"--max-scenes must be >= 1, got {args.max_scenes}")
-    if args.command == "stop" and (args.run_dir is None or not Path(args.run_dir).is_dir()):
+    if args.command == "stop" and args.run_dir is None:
+        ap.error("`stop` needs RUN_DIR, a run folder recorded by `goal_detectors.py record`")
+    if args.command == "stop" and not Path(args.run_dir).is_dir():
         ap.error(f"run folder not found: {args.run_dir} (run `goal_detectors.py record` first)")
     try:
         (localise if args.command == "localise" else stop)(args, replay_navigator(args.place_model, args.dataset))
