@@ -10,6 +10,7 @@ import torch
 from safetensors.torch import save_file
 
 from nolo.model import encoders as E
+from nolo.model.runtime import OnnxRuntimeEncoder, onnx_runtime_encoder
 
 torch.set_num_threads(1)
 
@@ -92,6 +93,31 @@ def test_frozen_encoders_fold_batch_norm_and_give_the_same_features(name, has_ba
     fused.train()  # folded: a parent module's train() cannot switch batch statistics back on
     with torch.no_grad():
         torch.testing.assert_close(fused(x), plain(x), rtol=1e-4, atol=1e-4)
+
+
+@pytest.mark.parametrize("name", ["efficientnet_lite0", "random"])
+def test_onnx_runtime_encoder_gives_pytorchs_features_the_same_at_every_batch_size(name):
+    torch.manual_seed(0)
+    enc = E.build_goal_encoder(name)
+    fast = onnx_runtime_encoder(enc, 64)
+    assert isinstance(fast, OnnxRuntimeEncoder)
+    frames = torch.randint(0, 256, (5, 3, 64, 64), dtype=torch.uint8)
+    ref, out = E.encode_frames(enc, frames), E.encode_frames(fast, frames)
+    assert out.shape == ref.shape and out.dtype == torch.float32
+    torch.testing.assert_close(out, ref, rtol=1e-4, atol=1e-4)
+    one_at_a_time = torch.cat([E.encode_frames(fast, frames[i:i + 1]) for i in range(5)])
+    assert torch.equal(one_at_a_time, out)  # results must not depend on how many views come together
+    with pytest.raises(ValueError, match=r"expects images \(B, 3, 64, 64\)"):
+        fast(torch.rand(1, 3, 32, 32))
+
+
+def test_onnx_runtime_encoder_falls_back_to_pytorch_with_a_warning_when_onnxruntime_is_missing(monkeypatch):
+    import sys
+
+    monkeypatch.setitem(sys.modules, "onnxruntime", None)  # import onnxruntime -> ImportError
+    enc = E.build_goal_encoder("random")
+    with pytest.warns(UserWarning, match="ONNX Runtime encoder not used"):
+        assert onnx_runtime_encoder(enc, 32) is enc
 
 
 def test_fusion_keeps_the_plain_encoder_when_registration_order_is_not_call_order():

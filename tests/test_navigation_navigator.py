@@ -416,6 +416,14 @@ def test_episodes_stepped_together_equal_one_at_a_time(sim, nav_rooms_spec, plac
         HierarchicalNavigator.act_together(navs, [scene.frames()[0]])
     with pytest.raises(ValueError, match="reset"):
         nav.spawn().act(scene.frames()[0])
+    # the views met on the way were encoded by ONNX Runtime, the video by PyTorch
+    from nolo.model.runtime import OnnxRuntimeEncoder
+
+    assert isinstance(nav.view_encoder, OnnxRuntimeEncoder) and all(n.view_encoder is nav.view_encoder for n in navs)
+    plain = HierarchicalNavigator(place_model[0], runtime="torch")
+    assert plain.view_encoder is plain.encoder
+    with pytest.raises(ValueError, match="runtime must be 'onnx' or 'torch'"):
+        HierarchicalNavigator(place_model[0], runtime="tensorrt")
 
 
 def test_a_nolo_run_as_the_local_policy(sim, nav_rooms_spec, place_model, two_room_data, tmp_path):

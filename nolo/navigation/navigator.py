@@ -59,6 +59,7 @@ import torch
 
 from nolo.actions import Action
 from nolo.fileio import content_digest
+from nolo.model.place_model import PairOutput
 from nolo.navigation.graph import ContextGraph, GraphConfig
 from nolo.navigation.localisation import LocaliserConfig, ParticleLocaliser
 from nolo.navigation.obstacles import ObstacleMemory
@@ -69,8 +70,9 @@ VIEW_MATCHES = ("place", "features", "blend", "pixels", "pixels-place", "pixels-
 GOAL_MATCHES = ("place", "features", "blend", "pixels", "pixels-features")
 CACHE_SIZE = 4
 ENCODER_BATCH = 8
-"""act_together encodes at most this many views at once: up to 8 the encoder's features are
-the same to the bit as one view at a time (measured, benchmarks/speed/bench_batching.py)."""
+"""act_together encodes at most this many views at once: up to 8 PyTorch's encoder features are
+the same to the bit as one view at a time (ONNX Runtime's at any batch size; measured,
+benchmarks/speed/bench_batching.py)."""
 
 
 @dataclass
@@ -465,20 +467,27 @@ class HierarchicalNavigator:
 
     def __init__(self, place_model: str | os.PathLike, config: NavigatorConfig | dict | None = None, seed: int = 0,
                  label_backend: str = "dis", num_threads: int | None = 1, feature_cache: str | os.PathLike | None = None,
-                 local_policy: str | os.PathLike | None = None, **overrides):
+                 local_policy: str | os.PathLike | None = None, runtime: str = "onnx", **overrides):
         """``place_model``: a file written by `nolo train-place`. ``feature_cache``: a folder where
         the encoder features of context videos are kept by content hash, so evaluation workers
         and later runs encode each video once. ``local_policy``: a trained NOLO run (or bundle)
         that steers instead of the place model's action head near the goal, and instead of the
         collector's walk where the map cannot help (not placed on it, goal not in the video);
-        it sees every frame, as it was trained to. Other keyword arguments set NavigatorConfig
-        fields (``stop_threshold=1.0``, ``graph.link_radius=1.0``)."""
+        it sees every frame, as it was trained to. ``runtime``: what runs the networks at every
+        step (the frame encoder on the views met, the place model on them), "onnx" (ONNX
+        Runtime: 2-3x faster on the CPU at a few views a step; nolo.model.runtime) or "torch";
+        context videos and goal images are encoded with PyTorch either way (the feature cache
+        holds its features). Other keyword arguments set NavigatorConfig fields
+        (``stop_threshold=1.0``, ``graph.link_radius=1.0``)."""
         from nolo.model.encoders import build_goal_encoder
         from nolo.model.place_model import load_place_model
+        from nolo.model.runtime import PlaceSteps, onnx_runtime_encoder
 
         if isinstance(config, dict):
             config = NavigatorConfig(**config)
         cfg = config or NavigatorConfig()
+        if runtime not in ("onnx", "torch"):
+            raise ValueError(f"runtime must be 'onnx' or 'torch', got {runtime!r}")
         for k, v in overrides.items():  # flat keys from a method spec: stop_threshold=1.0, ...
             section, _, name = k.partition(".")
             if name and section in ("graph", "localiser") and hasattr(getattr(cfg, section), name):
@@ -534,6 +543,9 @@ class HierarchicalNavigator:
             warnings.warn(f"{place_model} has no free-space head: the navigator explores as the collector walks "
                           f"(train the place model again with `nolo train-place` for one, or set free_space=false)", stacklevel=2)
         self.encoder = build_goal_encoder(self.mcfg.encoder, self.mcfg.encoder_weights)
+        threads = int(num_threads or torch.get_num_threads())
+        self.view_encoder = self.encoder if runtime == "torch" else onnx_runtime_encoder(self.encoder, self.mcfg.image_size, threads)
+        self.place_steps = PlaceSteps(self.model, runtime, threads)
         self.turn = math.radians(self.mcfg.turn_degrees)
         self.turns_per_circle = max(1, round(2 * math.pi / self.turn))
         if feature_cache is not None:
@@ -555,13 +567,14 @@ class HierarchicalNavigator:
 
     # ------------------------------------------------------------------ features
     @torch.no_grad()
-    def _features(self, frames: np.ndarray) -> torch.Tensor:
+    def _features(self, frames: np.ndarray, views: bool = False) -> torch.Tensor:
+        """Encoder features of frames; ``views``: views met while navigating (`view_encoder`)."""
         from nolo.model.encoders import encode_frames, resize_frames
 
         frames = np.asarray(frames)
         if frames.ndim == 3:
             frames = frames[None]
-        return encode_frames(self.encoder, resize_frames(frames, self.mcfg.image_size))
+        return encode_frames(self.view_encoder if views else self.encoder, resize_frames(frames, self.mcfg.image_size))
 
     def _video_features(self, frames: np.ndarray, digest: str, index: np.ndarray) -> torch.Tensor:
         """Encoder features of the frames ``index`` of a video (the graph's nodes: the frames
@@ -623,6 +636,7 @@ class HierarchicalNavigator:
         mean = feats.mean(0)
         with torch.no_grad():
             emb = self.model.embed(feats, mean)
+            pair_b = self.model.pair_terms(emb)  # the nodes' share of every view match (pair_rows)
         closures = self._visual_closures(emb)
         poses = walk.poses
         if self.cfg.correct_drift and len(closures):
@@ -635,7 +649,7 @@ class HierarchicalNavigator:
         graph.add_closures(closures)
         forward = np.zeros(len(walk.frames), dtype=bool)  # the move from each node to the next went straight on
         forward[:-1] = actions[walk.frames[1:] - 1] == int(Action.MOVE_FORWARD)
-        m = {"graph": graph, "mean": mean, "emb": emb, "closures": closures, "odometry": walk.poses,
+        m = {"graph": graph, "mean": mean, "emb": emb, "pair_b": pair_b, "closures": closures, "odometry": walk.poses,
              "unit": torch.nn.functional.normalize(feats - mean, dim=1), "forward": forward}
         if self.cfg.goal_colour > 0:
             m["colour"] = colour_histograms(frames[walk.frames])
@@ -714,7 +728,9 @@ class HierarchicalNavigator:
         self.goal_features = self._features(self.goal_rgb)
         self.goal_unit = self._centred_unit(self.goal_features[0])
         self.goal_templates = object_templates(self.goal_rgb) if self.cfg.approach_servo else []
-        return self._embed(self.goal_features)[0]
+        e_goal = self._embed(self.goal_features)[0]
+        self.goal_terms = self.model.pair_terms(e_goal[None])  # the goal's share of every step's pair_rows
+        return e_goal
 
     @torch.no_grad()
     def locate_goal(self, goal_image) -> tuple[np.ndarray, np.ndarray]:
@@ -995,7 +1011,7 @@ class HierarchicalNavigator:
                 todo.append(i)
         for chunk in range(0, len(todo), ENCODER_BATCH):
             idx = todo[chunk: chunk + ENCODER_BATCH]
-            batch = navigators[0]._features(np.stack([frames[i] for i in idx]))
+            batch = navigators[0]._features(np.stack([frames[i] for i in idx]), views=True)
             for row, i in enumerate(idx):
                 feats[i] = batch[row: row + 1]
         return [nav._act_on(frame, f) for nav, frame, f in zip(navigators, frames, feats, strict=True)]
@@ -1008,7 +1024,8 @@ class HierarchicalNavigator:
         """One step from the view and its encoder features (1, feature_dim)."""
         blocked = self._blocked(frame)
         self.last_frame, self.last_features = frame.copy(), feats
-        e_obs = self._embed(feats)[0]
+        e_obs, free = self.place_steps.views(feats, self.map["mean"])
+        e_obs = e_obs[0]
         if self.last_action is not None:
             if self.localiser is not None:
                 self.localiser.move(self.last_action, blocked)
@@ -1027,10 +1044,11 @@ class HierarchicalNavigator:
                 self.pose = None  # the views match no place of the walk: not on the map
             self.last_match = match  # per node, this step's view match (probes read it)
         if self.uses_free_space:
-            self.free = self.model.free_logits(feats[0], self.map["mean"]).softmax(-1).numpy()
+            self.free = free[0].softmax(-1).numpy()
             if self.cfg.explore == "frontier":
                 self.explorer.see(self.own_xy, self.own_heading, self.free)
-        to_goal = self.model.pair(e_obs, self.goal_embedding)
+        to_goal = self.place_steps.pair_rows(e_obs, self.goal_embedding[None], self.goal_terms)
+        to_goal = PairOutput(to_goal.steps_logits[0], to_goal.same_logit[0], to_goal.action_logits[0])
         self.local_action = None if self.local is None else int(self.local.act(frame))
         goal_cos = float(unit @ self.goal_unit)
         step = {"blocked": blocked, "margin": round(float(self.margin), 2), "goal_cos": round(goal_cos, 4),
@@ -1096,9 +1114,10 @@ class HierarchicalNavigator:
         if 0 < k < len(cos):
             cand = np.argpartition(-cos, k - 1)[:k]
             place = np.zeros(len(cos), dtype=np.float32)
-            place[cand] = self.model.pair(e_obs, emb[torch.from_numpy(cand)]).within(within).numpy()
+            rows = torch.from_numpy(cand)
+            place[cand] = self.place_steps.pair_rows(e_obs, emb[rows], self.map["pair_b"][rows]).within(within).numpy()
         else:
-            place = self.model.pair(e_obs, emb).within(within).numpy()
+            place = self.place_steps.pair_rows(e_obs, emb, self.map["pair_b"]).within(within).numpy()
         match = place if mode == "place" else place * self._feature_match(unit, cos)
         if self.cfg.view_align > 0:
             match = self._align_check(match)
