@@ -333,3 +333,22 @@ def test_the_recurrent_state_can_restart_every_k_steps(run):
     for bad in (0, -2, 2.5, True):
         with pytest.raises(ValueError, match="state_reset_every"):
             NoloPolicy(run_dir, state_reset_every=bad)
+
+
+def test_the_observation_is_encoded_by_onnx_runtime_with_pytorchs_outputs(tmp_path_factory):
+    from nolo.model.runtime import OnnxRuntimeEncoder
+
+    root, run_dir = make_tiny_run(tmp_path_factory, "train.labels=ground_truth model.visual_mode=frozen")
+    scene = Dataset(root).scenes()[0]
+    frames, actions = scene.frames(), scene.actions
+    fast, plain = NoloPolicy(run_dir), NoloPolicy(run_dir, runtime="torch")
+    assert fast.cfg.model.visual_mode == "frozen" and isinstance(fast.network.view_encoder, OnnxRuntimeEncoder)
+    assert plain.network.view_encoder is plain.network.feature_encoder
+    for p in (fast, plain):
+        p.reset(frames, frames[-1], actions)
+    for t in range(4):
+        a, b = (p.network.step(p.memory, p.state, frames[t], p.goal) for p in (fast, plain))
+        torch.testing.assert_close(a.logits, b.logits, rtol=1e-4, atol=1e-4)
+        torch.testing.assert_close(a.termination, b.termination, rtol=1e-4, atol=1e-4)
+    with pytest.raises(ValueError, match="runtime must be 'onnx' or 'torch'"):
+        NoloPolicy(run_dir, runtime="tflite")

@@ -1,12 +1,13 @@
 """Measure what serving adds: `act` over a loopback websocket against the in-process NoloPolicy,
 and throughput with several sessions at once on one core.
 
-    python -m nolo.serving.latency RUN_OR_BUNDLE [--size 224] [--steps 200] [--sessions 8]
+    python -m nolo.serving.latency RUN_OR_BUNDLE [--size 224] [--steps 200] [--sessions 8] [--runtime onnx|torch]
 
 The server runs in its own process pinned to one CPU core (one torch thread, one policy
 thread); clients send JPEG frames (quality 90) of a smooth synthetic scene of ``size`` pixels.
 Prints one JSON object: median / p90 milliseconds per act in-process and remote, the added
-median, and acts per second with ``sessions`` clients at once.
+median, and acts per second with ``sessions`` clients at once. ``--runtime``: what encodes the
+observation (NoloPolicy's ``runtime``), in-process and in the server alike.
 """
 
 from __future__ import annotations
@@ -33,7 +34,7 @@ def _frames(n: int, size: int) -> np.ndarray:
     return np.stack(out)
 
 
-def _serve(target: str, port_queue, core: int | None) -> None:
+def _serve(target: str, port_queue, core: int | None, runtime: str = "onnx") -> None:
     if core is not None and hasattr(os, "sched_setaffinity"):
         os.sched_setaffinity(0, {core})
     import asyncio
@@ -43,7 +44,7 @@ def _serve(target: str, port_queue, core: int | None) -> None:
     torch.set_num_threads(1)
     from nolo.serving.server import PolicyServer, policy_factory
 
-    factory, name = policy_factory(target)
+    factory, name = policy_factory(target, runtime=runtime)
     server = PolicyServer(factory, name=name, workers=1, max_sessions=256)
     asyncio.run(server.serve("127.0.0.1", 0, ready=port_queue.put))
 
@@ -53,7 +54,8 @@ def _pct(xs: list[float], q: float) -> float:
     return xs[min(len(xs) - 1, int(q * len(xs)))]
 
 
-def measure(target: str, size: int = 224, steps: int = 200, sessions: int = 8, core: int | None = 0) -> dict:
+def measure(target: str, size: int = 224, steps: int = 200, sessions: int = 8, core: int | None = 0,
+            runtime: str = "onnx") -> dict:
     import torch
 
     from nolo.client import PolicyClient
@@ -65,7 +67,7 @@ def measure(target: str, size: int = 224, steps: int = 200, sessions: int = 8, c
     context, goal = frames[:60], frames[-1]
     jpegs = [encode_image(f, "jpeg", 90) for f in frames]
 
-    local = NoloPolicy(target)
+    local = NoloPolicy(target, runtime=runtime)
     local.reset(context, goal, context_actions=np.zeros(len(context) - 1, np.int64))
     from nolo.serving.wire import decode_image
 
@@ -77,7 +79,7 @@ def measure(target: str, size: int = 224, steps: int = 200, sessions: int = 8, c
 
     ctx = mp.get_context("spawn")
     q = ctx.Queue()
-    proc = ctx.Process(target=_serve, args=(target, q, core), daemon=True)
+    proc = ctx.Process(target=_serve, args=(target, q, core, runtime), daemon=True)
     proc.start()
     try:
         port = q.get(timeout=300)
@@ -114,7 +116,7 @@ def measure(target: str, size: int = 224, steps: int = 200, sessions: int = 8, c
         proc.terminate()
         proc.join(10)
     med_local, med_remote = statistics.median(local_ms), statistics.median(remote_ms)
-    return {"size": size, "steps": steps, "in_process_ms": {"median": round(med_local, 3), "p90": round(_pct(local_ms, 0.9), 3)},
+    return {"size": size, "steps": steps, "runtime": runtime, "in_process_ms": {"median": round(med_local, 3), "p90": round(_pct(local_ms, 0.9), 3)},
             "remote_ms": {"median": round(med_remote, 3), "p90": round(_pct(remote_ms, 0.9), 3)},
             "server_side_ms_median": round(statistics.median(server_ms), 3),
             "added_ms_median": round(med_remote - med_local, 3),
@@ -129,8 +131,9 @@ def main() -> None:
     ap.add_argument("--steps", type=int, default=200)
     ap.add_argument("--sessions", type=int, default=8)
     ap.add_argument("--core", type=int, default=0, help="CPU core the server is pinned to (-1: not pinned)")
+    ap.add_argument("--runtime", choices=("onnx", "torch"), default="onnx", help="what encodes the observation")
     a = ap.parse_args()
-    print(json.dumps(measure(a.target, a.size, a.steps, a.sessions, None if a.core < 0 else a.core), indent=1))
+    print(json.dumps(measure(a.target, a.size, a.steps, a.sessions, None if a.core < 0 else a.core, a.runtime), indent=1))
 
 
 if __name__ == "__main__":

@@ -30,7 +30,12 @@ from nolo.training.trainer import load_policy
 class NoloNetwork:
     """The model of a run folder with its encoders (eval mode, no gradients)."""
 
-    def __init__(self, run_dir: str | os.PathLike, device: str = "cpu"):
+    def __init__(self, run_dir: str | os.PathLike, device: str = "cpu", runtime: str = "onnx"):
+        """``runtime``: what encodes the observation at every step on the CPU, "onnx" (ONNX
+        Runtime, 2-3x faster at one view; nolo.model.runtime) or "torch"; context videos and
+        goal images, and every frame on another device, go through PyTorch."""
+        if runtime not in ("onnx", "torch"):
+            raise ValueError(f"runtime must be 'onnx' or 'torch', got {runtime!r}")
         self.model, self.cfg = load_policy(run_dir, device)
         m = self.cfg.model
         self.device = torch.device(device)
@@ -39,15 +44,23 @@ class NoloNetwork:
         if m.visual_mode == "frozen":
             same = (m.visual_encoder, m.visual_weights) == (m.goal_encoder, m.goal_weights)
             self.feature_encoder = self.goal_encoder if same else build_goal_encoder(m.visual_encoder, m.visual_weights).to(self.device)
+        self.view_encoder = self.feature_encoder  # the observation's, at every step
+        if self.feature_encoder is not None and runtime == "onnx" and self.device.type == "cpu":
+            from nolo.model.runtime import onnx_runtime_encoder
 
-    def _visual_inputs(self, frames: np.ndarray) -> torch.Tensor:
+            self.view_encoder = onnx_runtime_encoder(self.feature_encoder, m.image_size, torch.get_num_threads())
+
+    def _visual_inputs(self, frames: np.ndarray, views: bool = False) -> torch.Tensor:
         x = resize_frames(frames, self.cfg.model.image_size).to(self.device)
-        return encode_frames(self.feature_encoder, x) if self.feature_encoder is not None else x
+        if self.feature_encoder is None:
+            return x
+        return encode_frames(self.view_encoder if views else self.feature_encoder, x)
 
     @torch.no_grad()
-    def embed_frames(self, frames: np.ndarray) -> torch.Tensor:
-        """Visual embeddings e^s (N, visual_dim) of RGB frames (N, H, W, 3)."""
-        return self.model.embed_frames(self._visual_inputs(np.asarray(frames)))
+    def embed_frames(self, frames: np.ndarray, views: bool = False) -> torch.Tensor:
+        """Visual embeddings e^s (N, visual_dim) of RGB frames (N, H, W, 3); ``views``:
+        observations met while navigating (encoded with `view_encoder`)."""
+        return self.model.embed_frames(self._visual_inputs(np.asarray(frames), views))
 
     @torch.no_grad()
     def encode_goal(self, image: np.ndarray) -> torch.Tensor:
@@ -97,4 +110,4 @@ class NoloNetwork:
     @torch.no_grad()
     def step(self, memory: ContextMemory, state: torch.Tensor, frame: np.ndarray, goal: torch.Tensor) -> StepOutput:
         """One recurrent step (eq. 1) on an RGB frame (H, W, 3) from state h_t (1, H)."""
-        return self.model.step(memory, state, self.embed_frames(np.asarray(frame)[None]), goal)
+        return self.model.step(memory, state, self.embed_frames(np.asarray(frame)[None], views=True), goal)

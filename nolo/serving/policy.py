@@ -47,6 +47,9 @@ context (VNBert.empty_context) and the video and its labels are not read.
 `state_reset_every=K` puts the recurrent state back to h_0 (the context's initial state) after
 every K recurrent steps: training unrolls the state over `train.horizon` steps only (5 in the
 `cpu` preset), an episode runs it for up to 500. None (the default) never resets it.
+
+`runtime="onnx"` (the default) encodes the observation of every step with ONNX Runtime on the
+CPU (nolo.model.runtime: 2-3x faster than PyTorch at one view); "torch" keeps PyTorch.
 """
 
 from __future__ import annotations
@@ -147,7 +150,7 @@ class NoloPolicy:
     def __init__(self, run_dir: str | os.PathLike, device: str = "cpu", beta: float = 0.5, epsilon: float = 0.999,
                  stop_threshold: float | None = None, seed: int = 0, label_backend: str = "dis", num_threads: int | None = 1,
                  unstick: bool = True, update_every_frame: bool = True, rank_by: str | None = None,
-                 use_context: bool = True, state_reset_every: int | None = None):
+                 use_context: bool = True, state_reset_every: int | None = None, runtime: str = "onnx"):
         from nolo.serving.network import NoloNetwork
 
         if not 0.0 <= beta < 1.0:
@@ -162,7 +165,7 @@ class NoloPolicy:
         if num_threads:
             # one thread per process: evaluation runs several workers on few cores
             torch.set_num_threads(int(num_threads))
-        self.network = NoloNetwork(run_dir, device=device)
+        self.network = NoloNetwork(run_dir, device=device, runtime=runtime)
         self.model, self.cfg, self.device = self.network.model, self.network.cfg, self.network.device
         if stop_threshold is None:
             stop_threshold = default_stop_threshold(self.cfg)
