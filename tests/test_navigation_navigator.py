@@ -420,6 +420,10 @@ def test_episodes_stepped_together_equal_one_at_a_time(sim, nav_rooms_spec, plac
     from nolo.model.runtime import OnnxRuntimeEncoder
 
     assert isinstance(nav.view_encoder, OnnxRuntimeEncoder) and all(n.view_encoder is nav.view_encoder for n in navs)
+    from nolo.serving.server import fork_policy  # a server's sessions: copies that share the sessions
+
+    twin = fork_policy(nav, lambda: pytest.fail("the navigator was built again instead of copied"))
+    assert twin.view_encoder is nav.view_encoder and twin.place_steps is nav.place_steps
     plain = HierarchicalNavigator(place_model[0], runtime="torch")
     assert plain.view_encoder is plain.encoder
     with pytest.raises(ValueError, match="runtime must be 'onnx' or 'torch'"):

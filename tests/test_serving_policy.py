@@ -350,5 +350,10 @@ def test_the_observation_is_encoded_by_onnx_runtime_with_pytorchs_outputs(tmp_pa
         a, b = (p.network.step(p.memory, p.state, frames[t], p.goal) for p in (fast, plain))
         torch.testing.assert_close(a.logits, b.logits, rtol=1e-4, atol=1e-4)
         torch.testing.assert_close(a.termination, b.termination, rtol=1e-4, atol=1e-4)
+    # a server's sessions are copies of one policy: they share its ONNX Runtime session
+    from nolo.serving.server import fork_policy
+
+    twin = fork_policy(fast, lambda: pytest.fail("the policy was built again instead of copied"))
+    assert twin is not fast and twin.network.view_encoder is fast.network.view_encoder
     with pytest.raises(ValueError, match="runtime must be 'onnx' or 'torch'"):
         NoloPolicy(run_dir, runtime="tflite")

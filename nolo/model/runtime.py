@@ -74,6 +74,9 @@ class OnnxRuntimeEncoder:
     def eval(self) -> OnnxRuntimeEncoder:
         return self
 
+    def __deepcopy__(self, memo) -> OnnxRuntimeEncoder:
+        return self  # read-only (a session runs calls from several threads): copies of a policy share it
+
 
 def onnx_runtime_encoder(encoder: nn.Module, size: int, num_threads: int = 1) -> nn.Module | OnnxRuntimeEncoder:
     """`OnnxRuntimeEncoder` of ``encoder`` at ``size`` px, or ``encoder`` itself (see the module docstring)."""
@@ -145,6 +148,9 @@ class PlaceSteps:
         if not same:
             self.views_session = self.rows_session = None
             _fallback("place model", "its outputs differ from PyTorch's")
+
+    def __deepcopy__(self, memo) -> PlaceSteps:
+        return self  # read-only, as OnnxRuntimeEncoder: copies of a navigator share it
 
     @property
     def onnx(self) -> bool:
