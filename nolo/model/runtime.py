@@ -1,4 +1,6 @@
-"""The frozen networks a navigator runs at every step, run by ONNX Runtime instead of PyTorch.
+"""The frozen networks a policy runs at every step, run by ONNX Runtime instead of PyTorch:
+NOLO-H's frame encoder and place model (nolo.navigation), NOLO's observation encoder
+(nolo.serving.network).
 
 At a few views a step, on the CPU, PyTorch's per-call cost outweighs the arithmetic: the frame
 encoder (EfficientNet-Lite0, 128 px) takes 5.3-7.7 ms a view at batch 8-1 on one core and
@@ -26,7 +28,7 @@ def _session(module: nn.Module, example: tuple, inputs: list[str], outputs: list
     """An ONNX Runtime session of ``module`` (in eval mode) traced on ``example``."""
     import onnxruntime
 
-    module.eval()  # the exporter puts a module back in the mode it found it in
+    module.eval()  # traced in eval mode; the exporter leaves it in the mode it found
     buf = io.BytesIO()
     with warnings.catch_warnings(), torch.no_grad():
         warnings.simplefilter("ignore")  # the exporter's notes on traced shape checks
