@@ -230,7 +230,7 @@ def demo(
     train_steps: int = typer.Option(200, help="Updates per training run (cpu preset)."),
     workers: int = typer.Option(0, help="Parallel worker processes (0: one per CPU core)."),
 ) -> None:
-    """The main job, end to end on a small subset: collect, label, train NOLO and NOLO-C, evaluate, report."""
+    """The main job, end to end on a small subset: collect, label, train NOLO, NOLO-C and NOLO-H's place model, evaluate, report."""
     _checked(_int("--train-steps", train_steps, 1, 10_000_000), _int("--workers", workers, 0, MAX_WORKERS), _out_dir(out))
     from nolo.data.dataset import DatasetError
     from nolo.demo import DemoConfig, run_demo

@@ -2,7 +2,8 @@
 
 Every stage is the real one, only smaller: a handful of scenes, a few hundred updates of the
 `cpu` preset, a few episodes per method. The output folder holds the dataset, the pseudo
-labels, the two training runs (NOLO and NOLO-C), the evaluation results and the report.
+labels, the two training runs (NOLO and NOLO-C), the place model of the hierarchical navigator
+(NOLO-H, the context video as a map), the evaluation results and the report.
 Every stage resumes: running the demo again after an interruption continues where it stopped.
 """
 
@@ -22,12 +23,17 @@ class DemoConfig:
 
     resolution: int = 224
     """Frame size of the collected videos."""
+    num_frames: int = 900
+    """Frames of each context video (30 s at 30 fps)."""
     train_scenes: tuple[str, ...] = TRAIN_SCENES
     """Scenes the policy learns from (apartments train split)."""
     test_scenes: tuple[str, ...] = TEST_SCENES
     """Scenes it is evaluated on (one unseen room, one unseen layout)."""
     train_steps: int = 200
     """Updates of the cpu preset per training run."""
+    place_steps: int = 600
+    """Updates of NOLO-H's place model (its free-space head gets as many); `nolo train-place`
+    makes 3000 and 1500."""
     episodes_per_goal: int = 1
     """Evaluation episodes per (scene, goal object); every method gets the same ones."""
     episodes_per_scene: int = 6
@@ -46,6 +52,7 @@ def run_demo(out: str | Path, cfg: DemoConfig | None = None, log=print) -> dict:
     from nolo.labeling import label_dataset
     from nolo.simulator.protocol import SimulatorConfig
     from nolo.training.jobs import TrainJob, train_runs
+    from nolo.training.place import PlaceTrainConfig, train_place_model
 
     cfg = cfg or DemoConfig()
     out = Path(out)
@@ -60,7 +67,7 @@ def run_demo(out: str | Path, cfg: DemoConfig | None = None, log=print) -> dict:
         list(cfg.train_scenes + cfg.test_scenes),
         data,
         SimulatorConfig(resolution=cfg.resolution),
-        CollectConfig(episodes_per_goal=cfg.episodes_per_goal),
+        CollectConfig(num_frames=cfg.num_frames, episodes_per_goal=cfg.episodes_per_goal),
         workers=cfg.workers,
     )
     for sc in Dataset(data).scenes():
@@ -74,7 +81,8 @@ def run_demo(out: str | Path, cfg: DemoConfig | None = None, log=print) -> dict:
     agree = [float((sc.labels("dis").actions == sc.actions).mean()) for sc in scenes]
     log(f"        label accuracy against the simulator's true actions: {100 * sum(agree) / len(agree):.1f} % (the labeler never reads them)")
 
-    stage(f"3/5 training NOLO and NOLO-C side by side ({cfg.train_steps} updates of the cpu preset on pseudo labels)")
+    stage(f"3/5 training NOLO and NOLO-C side by side ({cfg.train_steps} updates of the cpu preset on pseudo labels), "
+          "then NOLO-H's place model")
     runs = {name: out / "runs" / name for name in ("nolo", "nolo-c")}
     jobs = [TrainJob(name, data, runs[name], "cpu", f"train.steps={cfg.train_steps} train.labels=dis{extra}".split())
             for name, extra in (("nolo", ""), ("nolo-c", " model.use_context=false"))]
@@ -83,9 +91,15 @@ def run_demo(out: str | Path, cfg: DemoConfig | None = None, log=print) -> dict:
         if hist:
             first, last = hist[0], hist[-1]
             log(f"        {job.name}: action loss {first.get('action', float('nan')):.3f} -> {last.get('action', float('nan')):.3f} over {last['step']} updates")
+    place = out / "runs" / "place.safetensors"
+    if not place.is_file():  # written atomically: a file there is a finished model
+        log(f"        NOLO-H's place model: {cfg.place_steps} updates on the training videos' pseudo-odometry")
+        train_place_model([data], place, PlaceTrainConfig(steps=cfg.place_steps, free_steps=cfg.place_steps, labels="dis"),
+                          log=lambda m: log(f"        {m}"), progress=False)
 
-    stage(f"4/5 evaluating NOLO, NOLO-C and a random policy on {len(cfg.test_scenes)} unseen scenes")
+    stage(f"4/5 evaluating NOLO-H, NOLO, NOLO-C and a random policy on {len(cfg.test_scenes)} unseen scenes")
     methods = {
+        "NOLO-H": {"kind": "hierarchical", "place_model": str(place), "feature_cache": str(data / ".nolo_cache" / "navigator")},
         "NOLO": {"kind": "nolo", "run_dir": str(runs["nolo"])},
         "NOLO-C": {"kind": "nolo", "run_dir": str(runs["nolo-c"])},
         "Random": {"kind": "random"},
@@ -101,4 +115,5 @@ def run_demo(out: str | Path, cfg: DemoConfig | None = None, log=print) -> dict:
         max_episodes=cfg.episodes_per_scene,
     )
     stage(f"5/5 report: {report['index']}")
-    return {"dataset": str(data), "runs": {k: str(v) for k, v in runs.items()}, **report, "seconds": time.time() - t_start}
+    return {"dataset": str(data), "runs": {k: str(v) for k, v in runs.items()}, "place_model": str(place), **report,
+            "seconds": time.time() - t_start}
