@@ -197,7 +197,7 @@ class PlaceModel(nn.Module):
         """`pair(ea, eb)` of one view a (embed_dim,) and rows b (N, embed_dim) whose
         `pair_terms` are ``b_terms``: the first layer split by its four inputs, the term in a
         computed once and the one in b ahead of time; a third fewer multiplications than
-        `pair` (a localisation step against 64 nodes: 0.64 against 0.96 ms on one core)."""
+        `pair` (a localisation step against 64 nodes: 0.69 against 0.86 ms on one core)."""
         first, d = self.pair_net[0], self.cfg.embed_dim
         w_a, _, w_ab, w_diff = first.weight.split(d, dim=1)
         h = torch.addmm(torch.addmm(b_terms + (ea @ w_a.T + first.bias), ea * eb, w_ab.T), (ea - eb).abs(), w_diff.T)

@@ -97,24 +97,25 @@ def onnx_runtime_encoder(encoder: nn.Module, size: int, num_threads: int = 1) ->
     return encoder
 
 
-class _Views(nn.Module):
-    def __init__(self, model: PlaceModel):
+class _Traced(nn.Module):
+    """``fn(model, *inputs)`` as a module the exporter can trace (the model's weights become the graph's)."""
+
+    def __init__(self, model: PlaceModel, fn):
         super().__init__()
-        self.model = model
+        self.model, self.fn = model, fn
 
-    def forward(self, features: Tensor, mean: Tensor):
-        emb = self.model.embed(features, mean)
-        return (emb, self.model.free_logits(features, mean)) if self.model.free_net is not None else (emb,)
+    def forward(self, *inputs: Tensor):
+        return self.fn(self.model, *inputs)
 
 
-class _Rows(nn.Module):
-    def __init__(self, model: PlaceModel):
-        super().__init__()
-        self.model = model
+def _views(m: PlaceModel, features: Tensor, mean: Tensor) -> tuple[Tensor, ...]:
+    emb = m.embed(features, mean)
+    return (emb, m.free_logits(features, mean)) if m.free_net is not None else (emb,)
 
-    def forward(self, ea: Tensor, eb: Tensor, b_terms: Tensor):
-        out = self.model.pair_rows(ea, eb, b_terms)
-        return out.steps_logits, out.same_logit, out.action_logits
+
+def _rows(m: PlaceModel, ea: Tensor, eb: Tensor, b_terms: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+    out = m.pair_rows(ea, eb, b_terms)
+    return out.steps_logits, out.same_logit, out.action_logits
 
 
 class PlaceSteps:
@@ -129,10 +130,10 @@ class PlaceSteps:
             return
         cfg = model.cfg
         try:
-            views = _session(_Views(model), (torch.zeros(2, cfg.feature_dim), torch.zeros(cfg.feature_dim)),
+            views = _session(_Traced(model, _views), (torch.zeros(2, cfg.feature_dim), torch.zeros(cfg.feature_dim)),
                              ["features", "mean"], ["embedding", "free_logits"][: 1 + (model.free_net is not None)],
                              {"features": {0: "batch"}}, num_threads)
-            rows = _session(_Rows(model), (torch.zeros(cfg.embed_dim), torch.zeros(3, cfg.embed_dim), torch.zeros(3, cfg.hidden)),
+            rows = _session(_Traced(model, _rows), (torch.zeros(cfg.embed_dim), torch.zeros(3, cfg.embed_dim), torch.zeros(3, cfg.hidden)),
                             ["ea", "eb", "b_terms"], ["steps_logits", "same_logit", "action_logits"],
                             {"eb": {0: "rows"}, "b_terms": {0: "rows"}}, num_threads)
         except Exception as err:  # noqa: BLE001 - any failure falls back to PyTorch
@@ -164,11 +165,9 @@ class PlaceSteps:
         frozen features (B, feature_dim) centred on ``mean``; logits None without the head."""
         if self.views_session is not None:
             out = _run(self.views_session, features=features, mean=mean)
-            return out[0], (out[1] if len(out) > 1 else None)
-        m = self.model
-        emb = torch.cat([m.embed(f[None], mean) for f in features])
-        free = torch.cat([m.free_logits(f[None], mean) for f in features]) if m.free_net is not None else None
-        return emb, free
+        else:  # one view at a time: PyTorch's outputs depend on the batch size
+            out = [torch.cat(part) for part in zip(*(_views(self.model, f[None], mean) for f in features), strict=True)]
+        return out[0], (out[1] if len(out) > 1 else None)
 
     @torch.no_grad()
     def pair_rows(self, ea: Tensor, eb: Tensor, b_terms: Tensor) -> PairOutput:
