@@ -171,6 +171,16 @@ def test_bad_inputs_are_one_line_errors(tiny_ds, tmp_path):
     assert not (tmp_path / "x.jsonl").exists() or (tmp_path / "x.jsonl").read_text() == ""
 
 
+def test_a_policy_refused_when_it_is_built_leaves_no_results_folder(sim, tiny_ds, tmp_path):
+    from nolo.evaluation import evaluate
+
+    out = tmp_path / "res"  # a value only the policy itself checks, when the runner builds it
+    with pytest.raises(ValueError, match="descriptor must be"):
+        evaluate(tiny_ds, {"t": {"kind": "topological", "labels": "ground_truth", "descriptor": "nope"}}, out,
+                 scene_ids=Dataset(tiny_ds).scene_ids()[:1], max_steps=5, max_episodes=1, show_progress=False, sim=sim)
+    assert not out.exists()
+
+
 def test_topological_policy_follows_the_context(tiny_ds):
     from nolo.evaluation.baselines import TopologicalPolicy, frame_features
 

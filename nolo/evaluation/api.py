@@ -118,8 +118,15 @@ def evaluate(
     out_dir = Path(out_dir)
     results = out_dir / "results.jsonl"
     cfg = RunConfig(max_steps=max_steps, success=success, batch=batch)
-    run_evaluation(dataset_root, methods, results, scenes, protocols, cfg, workers=workers, chunk_size=chunk_size,
-                   max_episodes=max_episodes, show_progress=show_progress, sim=sim)
+    created = not out_dir.exists()
+    try:
+        run_evaluation(dataset_root, methods, results, scenes, protocols, cfg, workers=workers, chunk_size=chunk_size,
+                       max_episodes=max_episodes, show_progress=show_progress, sim=sim)
+    except BaseException:
+        # a policy that cannot be built (a bad option value) fails in the workers: leave no empty folder behind
+        if created and out_dir.is_dir() and not any(out_dir.iterdir()):
+            out_dir.rmdir()
+        raise
     # report only what this call asked for: the file may hold other methods / settings too
     runs = method_seeds(methods)
     records = [r for r in read_results(results)
