@@ -211,3 +211,23 @@ def test_a_view_termination_head_reads_only_goal_and_view_and_gets_far_negatives
     from nolo.serving.policy import default_stop_threshold
 
     assert default_stop_threshold(cfg) == 0.5  # a view head cannot count steps: it may stop
+
+
+def test_object_scale_finds_how_big_the_goal_object_looks():
+    import cv2
+
+    from nolo.experimental.object_match import OBJECT_SIDE, object_scale, object_templates
+
+    rng = np.random.default_rng(0)
+    wall = cv2.resize(rng.integers(60, 120, (8, 8, 3), dtype=np.uint8), (224, 224), interpolation=cv2.INTER_NEAREST)
+    goal = wall.copy()
+    cv2.circle(goal, (112, 120), 60, (20, 40, 230), -1)  # a blue ball filling the middle
+    cv2.rectangle(goal, (90, 95), (130, 125), (240, 220, 30), -1)
+    templates = object_templates(goal)
+    assert templates and all(t.shape[1] <= OBJECT_SIDE for _, t in templates)
+    assert object_scale(templates, goal)[:2] == (1.0, pytest.approx(1.0, abs=0.01))
+    # the same scene from farther: the object at half its size, off the middle
+    far = wall.copy()
+    far[40:152, 100:212] = cv2.resize(goal, (112, 112), interpolation=cv2.INTER_AREA)
+    scale, ncc, x = object_scale(templates, far)
+    assert 0.45 <= scale <= 0.55 and ncc > 0.8 and x == pytest.approx(156 / 224, abs=0.05)

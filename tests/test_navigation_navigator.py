@@ -287,35 +287,6 @@ def test_face_once_lets_the_action_head_steer_at_a_goal_node(place_model, two_ro
     assert modes == {False: "face_goal", True: "goal_node"}
 
 
-def test_a_stall_while_following_the_map_makes_the_waypoints_place_dearer(place_model, two_room_data):
-    """trap_cost: when the progress check fires while the map was followed, the nodes around the
-    waypoint steered for cost more, and the plan is made again with them."""
-    import math
-
-    from nolo.navigation import HierarchicalNavigator
-
-    scene = Dataset(two_room_data).scenes()[0]
-    frames, labels = scene.frames(), scene.labels("ground_truth")
-    nav = HierarchicalNavigator(place_model[0], trap_cost=8.0, stall_window=4, approach_threshold=2.0)
-    nav.reset(frames, scene.goal_image(scene.goals[0]), labels.actions, context_static=labels.static, seed=0)
-    nav.act(frames[0])
-    to_goal = _goal_signals(nav, frames[0])
-    g, nav.goal_in_video = nav.map["graph"], True
-    far = int(np.argmax(np.where(np.isfinite(nav.cost), nav.cost, -1)))  # the node farthest from the goal
-    x, y, h = (float(v) for v in g.poses[far])
-    nav.pose, nav.last_mode = (x, y, h), "navigate"
-    assert nav._decide(to_goal, False, {}, 0.0)[1] in ("navigate", "face_goal", "goal_node")
-    nav.last_mode = "navigate"
-    wp, before = nav.last_waypoint, nav.cost.copy()
-    assert wp >= 0 and not nav.trap.any()
-    nav.recent.extend([(0.0, 0.0)] * 4)  # no progress over the window
-    assert nav._decide(to_goal, False, {}, 0.0)[1] == "escape"
-    near = g.tree.query_ball_point(g.poses[wp, :2], nav.cfg.trap_radius)
-    assert nav.trap[wp] == 8.0 and set(np.flatnonzero(nav.trap)) == set(near)
-    assert nav.cost[wp] > before[wp] and np.all(nav.cost[np.isfinite(before)] >= before[np.isfinite(before)] - 1e-9)
-    assert math.isfinite(nav.cost[far])
-
-
 def test_goal_not_in_video_for_a_goal_of_another_scene(place_model, two_room_data, other_house):
     from nolo.navigation import HierarchicalNavigator
 
@@ -480,61 +451,6 @@ def test_arrival_walks_a_few_steps_then_stops(place_model, two_room_data):
         HierarchicalNavigator(place_model[0], arrive_steps=-1)
 
 
-def test_object_scale_finds_how_big_the_goal_object_looks():
-    import cv2
-
-    from nolo.navigation.navigator import OBJECT_SIDE, object_scale, object_templates
-
-    rng = np.random.default_rng(0)
-    wall = cv2.resize(rng.integers(60, 120, (8, 8, 3), dtype=np.uint8), (224, 224), interpolation=cv2.INTER_NEAREST)
-    goal = wall.copy()
-    cv2.circle(goal, (112, 120), 60, (20, 40, 230), -1)  # a blue ball filling the middle
-    cv2.rectangle(goal, (90, 95), (130, 125), (240, 220, 30), -1)
-    templates = object_templates(goal)
-    assert templates and all(t.shape[1] <= OBJECT_SIDE for _, t in templates)
-    assert object_scale(templates, goal)[:2] == (1.0, pytest.approx(1.0, abs=0.01))
-    # the same scene from farther: the object at half its size, off the middle
-    far = wall.copy()
-    far[40:152, 100:212] = cv2.resize(goal, (112, 112), interpolation=cv2.INTER_AREA)
-    scale, ncc, x = object_scale(templates, far)
-    assert 0.45 <= scale <= 0.55 and ncc > 0.8 and x == pytest.approx(156 / 224, abs=0.05)
-
-
-def test_approach_servo_turns_toward_the_goal_object(place_model, two_room_data):
-    import cv2
-
-    from nolo.actions import Action
-    from nolo.navigation import HierarchicalNavigator
-
-    scene = Dataset(two_room_data).scenes()[0]
-    frames, labels = scene.frames(), scene.labels("ground_truth")
-    wall = cv2.resize(np.random.default_rng(1).integers(60, 120, (8, 8, 3), dtype=np.uint8), (224, 224),
-                      interpolation=cv2.INTER_NEAREST)
-    goal = wall.copy()
-    cv2.circle(goal, (112, 120), 60, (20, 40, 230), -1)
-    small = cv2.resize(goal, (112, 112), interpolation=cv2.INTER_AREA)
-    views = {}
-    for side, col in (("right", 112), ("left", 0), ("ahead", 56)):
-        views[side] = wall.copy()
-        views[side][56:168, col:col + 112] = small
-    # approach always on (threshold 0), the object looked for whatever the cosine
-    nav = HierarchicalNavigator(place_model[0], stop_threshold=1.0, approach_threshold=0.0, approach_servo=True,
-                                object_cosine=-1.0)
-    nav.reset(frames, goal, labels.actions, context_static=labels.static)
-    acts = {}
-    for side, view in views.items():
-        acts[side] = nav.act(view)
-        nav.executed(int(Action.TURN_LEFT))  # so that no view reads as a blocked move
-    assert acts == {"right": Action.TURN_RIGHT, "left": Action.TURN_LEFT, "ahead": Action.MOVE_FORWARD}
-    assert [t["mode"] for t in nav.trace] == ["approach"] * 3
-    # the place model never puts the goal near (threshold above 1): only servo_cosine starts the approach
-    for servo_cosine, expected in ((2.0, False), (-1.0, True)):
-        nav = HierarchicalNavigator(place_model[0], stop_threshold=1.0, approach_threshold=1.1, approach_servo=True,
-                                    object_cosine=-1.0, servo_cosine=servo_cosine)
-        nav.reset(frames, goal, labels.actions, context_static=labels.static)
-        assert (nav.act(views["right"]) == Action.TURN_RIGHT and nav.trace[-1]["mode"] == "approach") == expected
-
-
 def test_closure_candidates_find_the_exhaustive_search_closures(place_model, two_room_data):
     from nolo.navigation import HierarchicalNavigator
 
@@ -550,27 +466,6 @@ def test_closure_candidates_find_the_exhaustive_search_closures(place_model, two
         HierarchicalNavigator(place_model[0], closure_candidates=-1)
     with pytest.raises(ValueError, match="closure_max_gap must be >= 0"):
         HierarchicalNavigator(place_model[0], closure_max_gap=-1)
-
-
-def test_view_alignment_favours_the_node_whose_frame_is_the_view(place_model, two_room_data):
-    from nolo.navigation import HierarchicalNavigator
-
-    scene = Dataset(two_room_data).scenes()[0]
-    frames, labels = scene.frames(), scene.labels("ground_truth")
-    nav = HierarchicalNavigator(place_model[0], view_align=5)
-    nodes = nav.prepare(frames, labels.actions, labels.static)["graph"].frames
-    j = len(nodes) // 2
-    others = [j - 90, j - 45, j + 45, j + 90, j + 120]  # elsewhere on the walk
-    nav.last_small = nav.map["small"][j]  # the view: node j's own frame
-    match = np.zeros(len(nodes))
-    match[[j, *others]] = 1.0  # the features cannot tell them apart
-    match[others[-1]] = 0.9  # the sixth best is not checked ...
-    out = nav._align_check(match)
-    assert out[j] == 1.0 and (out[others[:-1]] < 1.0).all()
-    assert out[others[-1]] == pytest.approx(0.9 * out[others[:-1]].min())  # ... and counts as the worst checked
-    assert not nav._align_check(np.zeros(len(nodes))).any()
-    with pytest.raises(ValueError, match="view_align"):
-        HierarchicalNavigator(place_model[0], view_align=-1)
 
 
 def test_navigator_switches_given_as_text_read_false_as_false():
@@ -601,51 +496,6 @@ def test_a_read_only_video_given_again_is_not_hashed_again(monkeypatch):
     view = frames[:2]  # read-only but not its own bytes: hashed every time
     nav._video_digest(view), nav._video_digest(view)
     assert len(calls) == 6
-
-
-def test_off_map_views_are_not_placed_on_the_map(place_model, two_room_data):
-    """off_map_match: while the views' best match with the walk's nodes stays below it on
-    average, the robot is not placed on the map (and a pose it held is dropped); at 0 the same
-    views of the walk place it."""
-    from nolo.navigation import HierarchicalNavigator
-
-    scene = Dataset(two_room_data).scenes()[0]
-    frames, labels = scene.frames(), scene.labels("ground_truth")
-    placed = {}
-    for threshold in (0.0, 1.01):  # best matches are at most 1: 1.01 says every view is off the map
-        nav = HierarchicalNavigator(place_model[0], off_map_match=threshold, approach_threshold=2.0)
-        nav.reset(frames, scene.goal_image(scene.goals[0]), labels.actions, context_static=labels.static, seed=0)
-        steps = []
-        for frame in frames[:40]:
-            nav.act(frame)
-            nav.executed(int(labels.actions[len(steps)]))  # the walk's own moves: the views follow them
-            steps.append(nav.pose is not None)
-        placed[threshold] = steps
-    assert any(placed[0.0]) and not any(placed[1.01][3:])
-    with pytest.raises(ValueError, match="off_map"):
-        HierarchicalNavigator(place_model[0], off_map_window=0)
-
-
-def test_near_scan_looks_all_around_once_per_place_near_the_goal(place_model, two_room_data):
-    """near_scan: where the goal view is first put near, a whole turn on the spot (STOP may fire
-    on any of its headings); not again within near_scan_radius of that place."""
-    from nolo.actions import Action
-    from nolo.navigation import HierarchicalNavigator
-
-    scene = Dataset(two_room_data).scenes()[0]
-    frames, labels = scene.frames(), scene.labels("ground_truth")
-    nav = HierarchicalNavigator(place_model[0], near_scan=1e-9, approach_threshold=2.0)  # any view is "near"
-    nav.reset(frames, scene.goal_image(scene.goals[0]), labels.actions, context_static=labels.static, seed=0)
-    nav.act(frames[0])
-    to_goal = _goal_signals(nav, frames[0])
-    nav.scan_turns, nav.scan_places, nav.escape = 0, [], 0
-    decisions = [nav._decide(to_goal, False, {}, 0.0) for _ in range(nav.turns_per_circle + 1)]
-    assert decisions[: nav.turns_per_circle] == [(Action.TURN_LEFT, "scan")] * nav.turns_per_circle
-    assert decisions[-1][1] != "scan"  # the same place: no second look around
-    nav.own_xy = (nav.own_xy[0] + 10.0, nav.own_xy[1])  # far from it: looks again
-    assert nav._decide(to_goal, False, {}, 0.0) == (Action.TURN_LEFT, "scan")
-    with pytest.raises(ValueError, match="near_scan"):
-        HierarchicalNavigator(place_model[0], near_scan_radius=-1)
 
 
 def test_the_goal_detector_is_sure_of_the_goal_s_views_and_stops_after_a_run_of_them(place_model, two_room_data):

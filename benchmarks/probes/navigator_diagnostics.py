@@ -81,8 +81,8 @@ def main(argv: list[str] | None = None) -> int:
                          "right (localised: null when not placed), whether the particles' best pose was right "
                          "(particles_right, placed or not) and their margin, whether any node could be right there "
                          "(reachable: a context frame truly taken within 1 m and 45 degrees), the view's best match "
-                         "(view_match) and the estimate's margin, and the goal object's match "
-                         "in the view (object_scale, object_ncc, object_x) where approach_servo looked")
+                         "(view_match) and the estimate's margin, and the goal detector's "
+                         "probability (goal_detect) where `goal_detector` is on")
     ap.add_argument("--set", nargs="*", default=[], metavar="KEY=VALUE",
                     help="navigator options (NavigatorConfig fields), e.g. goal_match=features view_match=blend")
     args = ap.parse_args(argv)
@@ -164,7 +164,7 @@ def main(argv: list[str] | None = None) -> int:
                         goal_cos=t["goal_cos"], blocked=bool(t["blocked"]), action=int(a), localised=right,
                         particles_right=particles_right, particles_margin=round(min(float(margin), 99.0), 2),
                         reachable=reachable, view_match=t["view_match"], margin=t["margin"],
-                        **{k: t[k] for k in ("object_scale", "object_ncc", "object_x", "goal_detect") if k in t})) + "\n")
+                        **{k: t[k] for k in ("goal_detect",) if k in t})) + "\n")
                 if a == 3:
                     stopped_in, stopped_out = inside, not inside
                     success = inside

@@ -4,8 +4,8 @@
         [--split unseen_room] [--min-cosine 0.35] [--max-scenes N]
 
 The goal images were taken within 1 m of their object, facing it; a frame from farther shows
-the object smaller. The navigator's `object_scale` (nolo.navigation.navigator, used by
-`approach_servo`) finds the middle of the goal image in a view by normalised
+the object smaller. `object_scale` (nolo.experimental.object_match; NOLO-H's approach once
+steered by it) finds the middle of the goal image in a view by normalised
 cross-correlation at sizes 0.28-1.4x and returns the size that matches best. Here every goal
 image is matched with every context frame (the navigator's nodes) whose centred-feature cosine
 to it reaches `--min-cosine`, and scored with the simulator's truth. Printed:
@@ -63,15 +63,9 @@ def main(argv: list[str] | None = None) -> int:
     torch.set_num_threads(1)
     cv2.setNumThreads(1)
     from nolo.data.dataset import Dataset
+    from nolo.experimental.object_match import OBJECT_SCALES, object_matches, object_templates
     from nolo.navigation import HierarchicalNavigator
-    from nolo.navigation.navigator import (
-        OBJECT_SCALES,
-        advance_scores,
-        colour_histograms,
-        colour_match,
-        object_matches,
-        object_templates,
-    )
+    from nolo.navigation.navigator import advance_scores, colour_histograms, colour_match
 
     scenes = Dataset(args.dataset).scenes(family=args.family, split=args.split)[: args.max_scenes]
     if not scenes:

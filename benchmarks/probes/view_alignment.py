@@ -6,7 +6,7 @@
 For each scene, `--poses` navigable poses are drawn (seeded) and rendered. Each view is matched to
 the context frames by the centred cosine of its frozen EfficientNet-Lite0 features (128 px, what
 NOLO-H's localisation compares), and the `--top` best frames are checked again by aligning the
-pictures (NavigatorConfig.view_align): the labeler's scorer (nolo.labeling.rule.DenseScorer, 48 px
+pictures (once NavigatorConfig.view_align, measured level in closed loop and taken out): the labeler's scorer (nolo.labeling.rule.DenseScorer, 48 px
 grey) warps the view onto the frame under the navigator's motions (the same place, a step or two
 ahead or behind, a half or whole turn aside; `--flow`: with DIS flow after the warp), and the best
 motion's residual is the frame's misfit. A frame is right when it was taken within 1 m and 45
@@ -23,6 +23,13 @@ import time
 from pathlib import Path
 
 import numpy as np
+
+TURN_SHIFT = 0.266  # of the image width: how far one 30 degree turn moves the picture at the houses' 90 degree lens
+ALIGN_HYPOTHESES = [("zoom", 1.0), ("zoom", 1.3), ("zoom", 1 / 1.3), ("zoom", 1.7), ("zoom", 1 / 1.7),
+                    ("shift", TURN_SHIFT), ("shift", -TURN_SHIFT), ("shift", TURN_SHIFT / 2), ("shift", -TURN_SHIFT / 2)]
+"""The motions from a frame to the view: the same place, one or two steps ahead or behind (zooms
+1.3 and 1.7, as the labeler's forward hypotheses), a whole or half turn either way (the image
+shift of the collector's 30 degree turn at its 90 degree lens, 0.266 W)."""
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -49,7 +56,7 @@ def main(argv: list[str] | None = None) -> int:
     from nolo.labeling.flow import get_backend as flow_backend
     from nolo.labeling.rule import DenseScorer
     from nolo.model.encoders import build_goal_encoder, encode_frames, resize_frames
-    from nolo.navigation.navigator import ALIGN_HYPOTHESES, _small_grey
+    from nolo.navigation.navigator import _small_grey
     from nolo.simulator.backends import get_backend, make_simulator
     from nolo.simulator.protocol import Pose
 

@@ -13,7 +13,9 @@ Each is off by default and switched on with an ``experiment.`` setting of a trai
 
 And one of NOLO-H (nolo.navigation.navigator), off by default: ``explore="frontier"`` or
 ``"wall"``, walks off the map by frontiers of the free-space head's range readings or by the
-right-hand rule instead of the collector's walk (nolo.experimental.exploration).
+right-hand rule instead of the collector's walk (nolo.experimental.exploration). The goal
+object's size in a view (nolo.experimental.object_match), once an approach cue of NOLO-H, is
+left for benchmarks/probes/object_size.py.
 
 The training loop and the policy reach them only through ``build_model``, ``sampler_class``
 and ``training_hooks`` below (nolo.training.trainer), so nolo.model.vn_bert stays the paper's

@@ -95,22 +95,14 @@ class ContextGraph:
     def num_edges(self) -> int:
         return int(self.adjacency.nnz // 2)
 
-    def plan(self, goal_nodes, goal_costs=None, node_cost=None) -> tuple[np.ndarray, np.ndarray]:
+    def plan(self, goal_nodes, goal_costs=None) -> tuple[np.ndarray, np.ndarray]:
         """Cost to the nearest goal node from every node and each node's next node toward it
         (-1 at a goal node or where no goal is reachable). ``goal_costs`` start each goal node
-        with a cost (e.g. less confident goals farther away); ``node_cost`` (M,) makes every
-        edge dearer by half the costs of its two nodes (places to keep away from)."""
+        with a cost (e.g. less confident goals farther away)."""
         goal_nodes = np.asarray(goal_nodes, dtype=np.int64)
         if len(goal_nodes) == 0:
             raise ValueError("plan needs at least one goal node")
         adjacency = self.adjacency
-        if node_cost is not None:
-            node_cost = np.asarray(node_cost, dtype=np.float64)
-            if node_cost.shape != (self.n,) or not np.all(np.isfinite(node_cost) & (node_cost >= 0)):
-                raise ValueError(f"plan needs one finite node cost >= 0 per node, got shape {node_cost.shape}")
-            coo = adjacency.tocoo()
-            adjacency = coo_matrix((coo.data + 0.5 * (node_cost[coo.row] + node_cost[coo.col]), (coo.row, coo.col)),
-                                   shape=coo.shape).tocsr()
         if goal_costs is None:
             dist, pred, _ = dijkstra(adjacency, directed=False, indices=goal_nodes, min_only=True,
                                      return_predecessors=True)

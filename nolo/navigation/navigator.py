@@ -140,15 +140,6 @@ class NavigatorConfig:
     a 900-frame video) it was 40 % of a step; at K = 64 the apartments' random starts reach
     as many goals (21 / 25 / 19 of 45 against 19 / 26 / 20, 3 seeds) and the replayed views
     are localised as well (22.2 against 21.9 % metrically right)."""
-    view_align: int = 0
-    """Check the K nodes that match the view best by aligning the pictures themselves: the
-    labeler's motion hypotheses (nolo.labeling.rule.DenseScorer: the same view, a step ahead or
-    behind, half or a whole turn aside) warp the view onto the node's frame at 48 px, and the
-    best one's photometric residual is kept; the node's match is multiplied by exp(-residual /
-    `view_align_scale`) relative to the best of the K, the others by the worst factor. Frozen
-    features see what is in view; the alignment sees where it stands. 0: off."""
-    view_align_scale: float = 0.125
-    """Residual (texture-normalised grey levels) that divides a checked node's match by e."""
     localiser: LocaliserConfig = field(default_factory=LocaliserConfig)
     """How the robot is placed on the map (nolo.navigation.localisation)."""
     correct_drift: bool = True
@@ -178,16 +169,6 @@ class NavigatorConfig:
     """Steer for the map's waypoints along a grid path around every place where the robot's own
     moves were refused (nolo.navigation.obstacles), instead of straight at them and a random
     turn at each bump: off the walk the nearest node often stands behind a wall."""
-    off_map_match: float = 0.0
-    """Off the map: while the best view match (`view_match`'s best node) averaged over the last
-    `off_map_window` steps is below this, the views match no place of the walk well, and the
-    robot is taken to be where the video never went: it is not placed on the map (a pose held
-    is dropped) and it explores. 0: off (the default). At 0.35 it keeps 96 % of the right
-    placements and 68 % of the wrong ones (replayed buildings steps), brings 16 instead of 14
-    of 34 starts off the walk to it, and reaches 6 against 7 of the buildings' 60 random
-    starts, 31 against 32 of the apartments' 45 (seed 0; docs/results.md)."""
-    off_map_window: int = 16
-    """Steps the off-map test averages the best view match over (at least 4 must be seen)."""
     relocalise_after: int = 3
     """Steps of confident particles far from the estimate before it jumps to them."""
     relocalise_distance: float = 3.0
@@ -231,32 +212,9 @@ class NavigatorConfig:
     stop_detect_steps: int = 3
     """Views in a row the goal detector must be sure of before STOP (one sure view is often a
     look-alike passing by)."""
-    near_scan: float = 0.0
-    """Look all around (a whole turn on the spot) where P(the goal view within `approach_steps`)
-    first reaches this, once per place (`near_scan_radius`): inside the goal's region but not
-    facing it, one of the headings shows the goal as the goal image does, where STOP's
-    P(within `stop_steps`) is sure. 0: off (the default). At 0.9 with `stop_threshold` 0.8 under
-    the Habitat rule: 28 against 26 of 3 x 45 random starts, false STOPs 5 against 6; under the
-    paper's rule 91 of 135 either way (docs/results.md): level."""
-    near_scan_radius: float = 4.0
-    """Steps from every place it looked all around before `near_scan` looks again."""
     arrive_steps: int = 3
     """... it walks this many more steps straight on (a blocked move ends them early: the
     object, or what stands in front of it), then STOPs."""
-    object_cosine: float = 0.5
-    """The goal's middle is looked for in the view (`approach_servo`) only where the view's
-    centred-feature cosine to the goal image is at least this: a match of the middle alone finds
-    look-alikes."""
-    approach_servo: bool = False
-    """While approaching, steer by where the goal's middle was found in the view (turn toward it
-    when it is more than half a turn's image shift off the centre, else forward) instead of the
-    place model's action head, when it was found with a cross-correlation of at least 0.6.
-    Measured level with the action head: 54.07 against 52.59 % of the apartments' unseen-room
-    random starts, 41.67 against 40.74 % of the unseen layouts (3 seeds; docs/results.md)."""
-    servo_cosine: float = 2.0
-    """With `approach_servo`, also approach (by the servo) wherever the view's cosine to the goal
-    image reaches this and the goal's middle is found, even when the place model does not put
-    the goal near (above 1, the default: never)."""
     goal_visit_steps: int = 20
     """Steps spent at a goal node without recognising the goal before it is given up for the next
     (the action head steers toward the goal image meanwhile). At 20 against 6 (the default
@@ -296,16 +254,6 @@ class NavigatorConfig:
     ahead (`free_open`, at most half a turn), then step, instead of one random turn and a step
     (which bumped into the same wall again and again). Measured: collisions 19.8 -> 12.3 per
     episode, 80 -> 86 of the apartments' 3 x 45 random starts (docs/results.md)."""
-    trap_cost: float = 0.0
-    """Each time the progress check fires while the map was being followed, going through the
-    nodes within `trap_radius` steps of the waypoint steered for costs this many steps more
-    (the plan is made again): the way back after an escape leads less often into the trap the
-    robot escaped from (a wall between it and a waypoint, a doorway it misses). 0: off (the
-    default). Measured at 8: with the true pose 35 -> 38 of 45 random starts; with its own
-    pose level, 88 -> 89 of 3 x 45 random starts and 59 -> 56 of 3 x 36 unseen-layout ones
-    (docs/results.md)."""
-    trap_radius: float = 2.0
-    """Steps around the waypoint whose nodes `trap_cost` makes dearer."""
     face_once: bool = True
     """At a goal node, turn to face its view once; then the action head steers for the rest of
     the visit (`goal_visit_steps`) without being turned back to the node's heading (the two
@@ -313,56 +261,8 @@ class NavigatorConfig:
     3 x 45 random starts with `free_unstick` (docs/results.md)."""
 
 
-OBJECT_SCALES = (1.4, 1.2, 1.0, 0.85, 0.7, 0.55, 0.45, 0.35, 0.28)
-"""Sizes, relative to the goal image, at which `object_scale` looks for the goal's middle in a view."""
-OBJECT_SIDE = 64  # pixels: the goal image and the view are compared at this width
-
-
-def object_templates(goal: np.ndarray) -> list[tuple[float, np.ndarray]]:
-    """The middle of a goal image (the object it was taken of: the rows 1/6-11/12 and the
-    columns 1/6-5/6 of the frame), at OBJECT_SIDE px, resized to each of OBJECT_SCALES that fits."""
-    import cv2
-
-    side = OBJECT_SIDE
-    g = cv2.resize(np.ascontiguousarray(goal), (side, side), interpolation=cv2.INTER_AREA)
-    middle = g[side // 6: side - side // 12, side // 6: side - side // 6]
-    out = []
-    for s in OBJECT_SCALES:
-        w, h = round(middle.shape[1] * s), round(middle.shape[0] * s)
-        if 6 <= w <= side and 6 <= h <= side:
-            out.append((s, cv2.resize(middle, (w, h), interpolation=cv2.INTER_AREA)))
-    return out
-
-
-def object_matches(templates: list[tuple[float, np.ndarray]], view: np.ndarray) -> list[tuple[float, float, float]]:
-    """Per template of `object_templates`: its size, its best normalised cross-correlation
-    (-1..1) anywhere in ``view``, and where that match's centre lies across the view (0: the
-    left edge, 1: the right)."""
-    import cv2
-
-    v = cv2.resize(np.ascontiguousarray(view), (OBJECT_SIDE, OBJECT_SIDE), interpolation=cv2.INTER_AREA)
-    out = []
-    for s, t in templates:
-        _, r, _, loc = cv2.minMaxLoc(cv2.matchTemplate(v, t, cv2.TM_CCOEFF_NORMED))
-        out.append((s, float(r), (loc[0] + t.shape[1] / 2) / OBJECT_SIDE))
-    return out
-
-
-def object_scale(templates: list[tuple[float, np.ndarray]], view: np.ndarray) -> tuple[float, float, float]:
-    """The `object_matches` entry of the size at which the goal's middle matches ``view`` best."""
-    return max(object_matches(templates, view), key=lambda m: m[1], default=(0.0, -1.0, 0.5))
-
-
 COLOUR_BINS = (12, 4)  # hue x saturation bins of `colour_histograms`
 COLOUR_PRESENT = 0.01  # a goal image's colour counts when its bin covers at least this share of it
-
-
-TURN_SHIFT = 0.266  # of the image width: how far one 30 degree turn moves the picture at the houses' 90 degree lens
-ALIGN_HYPOTHESES = [("zoom", 1.0), ("zoom", 1.3), ("zoom", 1 / 1.3), ("zoom", 1.7), ("zoom", 1 / 1.7),
-                    ("shift", TURN_SHIFT), ("shift", -TURN_SHIFT), ("shift", TURN_SHIFT / 2), ("shift", -TURN_SHIFT / 2)]
-"""`view_align`'s motions from a node's frame to the view: the same place, one or two steps
-ahead or behind (zooms 1.3 and 1.7, as the labeler's forward hypotheses), a whole or half turn
-either way (the image shift of the collector's 30 degree turn at its 90 degree lens, 0.266 W)."""
 
 
 def _small_grey(frame: np.ndarray) -> np.ndarray:
@@ -508,8 +408,6 @@ class HierarchicalNavigator:
                              f"got {cfg.stall_window}, {cfg.escape_steps}, {cfg.goal_temperature}, {cfg.arrive_steps}")
         if cfg.view_candidates < 0:
             raise ValueError(f"view_candidates must be >= 0 (0: every node), got {cfg.view_candidates}")
-        if cfg.view_align < 0 or cfg.view_align_scale <= 0:
-            raise ValueError(f"need view_align >= 0 and view_align_scale > 0, got {cfg.view_align}, {cfg.view_align_scale}")
         if cfg.goal_advance < 0 or cfg.goal_colour < 0:
             raise ValueError(f"need goal_advance >= 0 and goal_colour >= 0, got {cfg.goal_advance}, {cfg.goal_colour}")
         if cfg.goal_detector < 0 or cfg.stop_detect_steps < 1:
@@ -519,11 +417,6 @@ class HierarchicalNavigator:
             raise ValueError(f"stop_detect={cfg.stop_detect} needs the goal detector: set goal_detector (e.g. 32)")
         if cfg.closure_candidates < 0:
             raise ValueError(f"closure_candidates must be >= 0 (0: every node), got {cfg.closure_candidates}")
-        if cfg.off_map_match < 0 or cfg.off_map_window < 1:
-            raise ValueError(f"need off_map_match >= 0 (0: off) and off_map_window >= 1, "
-                             f"got {cfg.off_map_match}, {cfg.off_map_window}")
-        if cfg.near_scan < 0 or cfg.near_scan_radius < 0:
-            raise ValueError(f"need near_scan >= 0 (0: off) and near_scan_radius >= 0, got {cfg.near_scan}, {cfg.near_scan_radius}")
         if cfg.explore not in EXPLORERS:
             raise ValueError(f"explore must be one of {', '.join(EXPLORERS)}, got {cfg.explore!r}")
         if not cfg.closure_max_gap >= 0:
@@ -653,8 +546,6 @@ class HierarchicalNavigator:
              "unit": torch.nn.functional.normalize(feats - mean, dim=1), "forward": forward}
         if self.cfg.goal_colour > 0:
             m["colour"] = colour_histograms(frames[walk.frames])
-        if self.cfg.view_align > 0:
-            m["small"] = np.stack([_small_grey(frames[i]) for i in walk.frames])
         if self.uses_pixels:
             from nolo.model.place_model import pixel_frames
 
@@ -727,7 +618,6 @@ class HierarchicalNavigator:
         self.goal_rgb = load_image(goal_image)
         self.goal_features = self._features(self.goal_rgb)
         self.goal_unit = self._centred_unit(self.goal_features[0])
-        self.goal_templates = object_templates(self.goal_rgb) if self.cfg.approach_servo else []
         e_goal = self._embed(self.goal_features)[0]
         self.goal_terms = self.model.pair_terms(e_goal[None])  # the goal's share of every step's pair_rows
         return e_goal
@@ -789,8 +679,6 @@ class HierarchicalNavigator:
         self.goal_in_video = bool(self.goal_present >= self.cfg.goal_absent)
         self.rng = np.random.default_rng(self.seed if seed is None else [self.seed, int(seed)])
         self.given_up: set[int] = set()
-        self.trap = None if self.map["graph"] is None else np.zeros(self.map["graph"].n)  # `trap_cost` per node
-        self.last_waypoint = -1
         if self.local is not None:  # without a video it runs as the paper's NOLO-C: no context
             self.local.use_context = context_frames is not None
             goal = load_image(goal_image)
@@ -834,11 +722,8 @@ class HierarchicalNavigator:
 
             self.explorer, self.wall = FrontierExplorer(self.obstacles), WallFollower(self.cfg.free_refused)
         self.recent: deque[tuple[float, float]] = deque(maxlen=self.cfg.stall_window)
-        self.matches: deque[float] = deque(maxlen=max(1, self.cfg.off_map_window))  # best view match per step
         self.escape = 0
         self.arriving = -1  # steps left before STOP once the goal view matched; -1: not arriving
-        self.scan_turns = 0  # `near_scan`: turns left of a look all around
-        self.scan_places: list[tuple[float, float]] = []
         self.trace: list[dict] = []  # per step: pose estimate, node, waypoint, mode (for pictures and probes)
 
     def _replan(self) -> None:
@@ -865,8 +750,7 @@ class HierarchicalNavigator:
         # steps, at most -log(1e-6) (never negative: the next best nodes' scores can all be tiny)
         top = float(conf.max())
         start = 4.0 * np.log(top / np.maximum(conf, 1e-6 * top)) if top > 0 else np.zeros(len(conf))
-        trap = self.trap if self.trap is not None and self.trap.any() else None
-        self.cost, self.pred = self.map["graph"].plan(self.active_goals, start, node_cost=trap)
+        self.cost, self.pred = self.map["graph"].plan(self.active_goals, start)
 
     # ------------------------------------------------------------------ acting
     def _blocked(self, frame: np.ndarray) -> bool:
@@ -1036,12 +920,7 @@ class HierarchicalNavigator:
             match = self._view_match(unit, e_obs)
             self.localiser.observe(match)
             self.match_max = float(match.max())
-            self.matches.append(self.match_max)
-            off_map = (self.cfg.off_map_match > 0 and len(self.matches) >= 4
-                       and float(np.mean(self.matches)) < self.cfg.off_map_match)
             self._track(*self.localiser.estimate())
-            if off_map:
-                self.pose = None  # the views match no place of the walk: not on the map
             self.last_match = match  # per node, this step's view match (probes read it)
         if self.uses_free_space:
             self.free = free[0].softmax(-1).numpy()
@@ -1057,9 +936,6 @@ class HierarchicalNavigator:
             w, b = self.detector
             step["goal_detect"] = round(float(1 / (1 + np.exp(-(float(unit.numpy() @ w) + b)))), 4)
             self.detect_run = self.detect_run + 1 if step["goal_detect"] >= self.cfg.stop_detect else 0
-        if self.goal_templates and goal_cos >= self.cfg.object_cosine:
-            scale, ncc, x = object_scale(self.goal_templates, frame)
-            step.update(object_scale=scale, object_ncc=round(ncc, 3), object_x=round(x, 3))
         action, mode = self._decide(to_goal, blocked, step, goal_cos)
         self.last_mode = mode
         step.update(mode=mode, action=int(action), pose=None if self.pose is None else tuple(self.pose))
@@ -1109,7 +985,7 @@ class HierarchicalNavigator:
                 cand = np.argpartition(-sim, k - 1)[:k] if 0 < k < len(sim) else np.arange(len(sim))
                 match[cand] = pixel[cand] * self.model.pair(e_obs, emb[torch.from_numpy(cand)]).within(
                     self.cfg.localiser.match_steps).numpy()
-            return self._align_check(match) if self.cfg.view_align > 0 else match
+            return match
         within = self.cfg.localiser.match_steps
         if 0 < k < len(cos):
             cand = np.argpartition(-cos, k - 1)[:k]
@@ -1118,37 +994,7 @@ class HierarchicalNavigator:
             place[cand] = self.place_steps.pair_rows(e_obs, emb[rows], self.map["pair_b"][rows]).within(within).numpy()
         else:
             place = self.place_steps.pair_rows(e_obs, emb, self.map["pair_b"]).within(within).numpy()
-        match = place if mode == "place" else place * self._feature_match(unit, cos)
-        if self.cfg.view_align > 0:
-            match = self._align_check(match)
-        return match
-
-    def _align_check(self, match: np.ndarray) -> np.ndarray:
-        """`view_align`: the best-matching nodes re-weighted by how well the view's pixels line
-        up with their frames (the labeler's residual after its best motion hypothesis)."""
-        if not hasattr(self, "_scorer"):
-            from nolo.labeling.flow import get_backend
-            from nolo.labeling.rule import DenseScorer
-
-            self._scorer = DenseScorer(get_backend("dis"))
-        k = min(self.cfg.view_align, len(match))
-        top = np.argpartition(-match, k - 1)[:k]
-        top = top[match[top] > 0]
-        if len(top) == 0:
-            return match
-        small, res = self.map["small"], np.full(len(top), np.inf)
-        for r, node in enumerate(top):
-            # the flow-free residual: as good a ranking as with flow here, at a tenth of the cost
-            e = self._scorer.errors(self._scorer.prepare(self.last_small, small[node]), ALIGN_HYPOTHESES, refine=False)
-            if np.isfinite(e).any():
-                res[r] = float(np.nanmin(e))
-        if not np.isfinite(res).any():
-            return match
-        res = np.where(np.isfinite(res), res, res[np.isfinite(res)].max())
-        factor = np.exp(-(res - res.min()) / self.cfg.view_align_scale)
-        out = match * factor.min()
-        out[top] = match[top] * factor
-        return out
+        return place if mode == "place" else place * self._feature_match(unit, cos)
 
     def executed(self, action: int) -> None:
         """Say which action was really executed after the last act() (a replay, or a robot that
@@ -1169,41 +1015,20 @@ class HierarchicalNavigator:
                 return int(Action.STOP), "stop"
             self.arriving -= 1
             return int(Action.MOVE_FORWARD), "arrive"
-        if self.scan_turns > 0:  # `near_scan`: looking all around near the goal
-            self.scan_turns -= 1
-            if self.scan_turns == 0:
-                self.recent.clear()  # turning on the spot is not being stuck
-            return int(Action.TURN_LEFT), "scan"
-        if (cfg.near_scan > 0 and p_near >= cfg.near_scan
-                and all(math.dist(self.own_xy, q) > cfg.near_scan_radius for q in self.scan_places)):
-            self.scan_places.append(self.own_xy)
-            self.scan_turns = self.turns_per_circle - 1
-            return int(Action.TURN_LEFT), "scan"
         if self.escape == 0 and len(self.recent) >= cfg.stall_window and math.dist(self.recent[0], self.recent[-1]) < cfg.stall_distance:
             self.escape, self.unstick_turns = cfg.escape_steps, 0
             self.recent.clear()
             if cfg.explore == "frontier" and self.last_mode in ("explore", "escape"):
                 self.explorer.drop_target()  # the way to this frontier is where it got stuck
-            if cfg.trap_cost > 0 and self.last_mode == "navigate" and self.last_waypoint >= 0:
-                g = self.map["graph"]
-                near = g.tree.query_ball_point(g.poses[self.last_waypoint, :2], cfg.trap_radius)
-                self.trap[np.asarray(near, dtype=np.int64)] += cfg.trap_cost
-                self._replan()
             self.pose, self.look_around, self.detour = None, 12, 0  # placed again from fresh views after the escape
         if self.escape > 0:
             self.escape -= 1
             return self._explore(blocked, collector=True), "escape"
-        servo = cfg.approach_servo and step.get("object_ncc", -1.0) >= 0.6
-        if p_near >= cfg.approach_threshold or (servo and goal_cos >= cfg.servo_cosine):
+        if p_near >= cfg.approach_threshold:
             if self.local_action is not None:
                 return self.local_action, "approach"
             if blocked:
                 return self._random_turn(), "approach"
-            if servo:
-                off = step["object_x"] - 0.5  # of the view's width
-                if abs(off) > TURN_SHIFT / 2:
-                    return int(Action.TURN_RIGHT if off > 0 else Action.TURN_LEFT), "approach"
-                return int(Action.MOVE_FORWARD), "approach"
             return int(to_goal.action_logits.argmax()), "approach"
         if self.unstick_turns > 0:  # `free_unstick`: turning after a blocked move until the view has room
             if self._room_ahead():
@@ -1262,7 +1087,7 @@ class HierarchicalNavigator:
             return int(to_goal.action_logits.argmax()), "goal_node"
         self.at_goal_steps = 0
         wp = g.waypoint(node, self.pred, cfg.lookahead)
-        step["waypoint"] = self.last_waypoint = int(wp)
+        step["waypoint"] = int(wp)
         return self._steer(g.poses[wp, :2]), "navigate"
 
     def _follow_node(self) -> tuple[int, float]:
