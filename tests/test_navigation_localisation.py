@@ -60,3 +60,17 @@ def test_a_view_matching_few_nodes_weighs_particles_as_the_full_grid_does():
         full.observe(np.where(match > 0, match, 0.0) + np.where(match > 0, 0.0, 1e-300))
     assert np.allclose(sparse.logw, full.logw, rtol=0, atol=1e-12)
     assert sparse.logw.max() > full.logw.min()  # the matching nodes' particles gained weight
+
+
+def test_particles_start_at_the_nodes_headings_and_as_many_turns_either_side_as_asked():
+    nodes = _square_walk()
+    bins = round(2 * math.pi / TURN)
+    node_bin = np.mod(np.rint(nodes[:, 2] / TURN).astype(int), bins)
+    for headings, per_node in ((0, 1), (1, 3), (2, 5), (6, bins), (20, bins)):
+        loc = ParticleLocaliser(nodes, TURN, LocaliserConfig(headings=headings, reseed=0.5))
+        assert len(loc.x) == per_node * len(nodes)
+        for _ in range(3):  # restarted particles keep to the same headings around their node's
+            loc.observe(np.random.default_rng(headings).random(len(nodes)))
+            node = np.argmin(np.hypot(loc.x[:, None] - nodes[None, :, 0], loc.y[:, None] - nodes[None, :, 1]), axis=1)
+            off = np.mod(loc.h - node_bin[node] + bins // 2, bins) - bins // 2
+            assert np.abs(off).max() <= min(headings, bins // 2)

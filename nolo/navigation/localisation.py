@@ -7,7 +7,8 @@ by every executed action exactly as the robot moved (a blocked MoveForward, seen
 unchanged frame, moves nothing), and weighted each step by how well the view matches the
 nodes near it.
 
-* Particles start at every node's pose, with the node's heading and one turn either side.
+* Particles start at every node's pose, with the node's heading and one turn either side
+  (`headings`).
 * Headings live on the turn lattice (multiples of the turn angle from the video's first
   frame), as the robot's own turns do.
 * The view's match with node n is P(at most `match_steps` steps between them) from the place
@@ -50,6 +51,11 @@ class LocaliserConfig:
     """Log-weight margin over the best rival (farther than `radius`) needed to call the robot localised."""
     cell: float = 0.5
     """Grid cell of the likelihood look-up, steps."""
+    headings: int = 1
+    """Particles start (and restart) at every node's pose with the node's heading and this many
+    turns either side of it (at half a circle's turns or more: every heading). Measured over 3
+    seeds: 0 reaches 242 of 378 apartments goals, 1 241; every heading 23 against 27 of 45
+    (docs/results.md)."""
 
 
 class ParticleLocaliser:
@@ -61,6 +67,9 @@ class ParticleLocaliser:
         self.rng = rng or np.random.default_rng(0)
         self.node_xy = np.asarray(node_poses, float)[:, :2]
         self.node_bin = np.mod(np.rint(np.asarray(node_poses, float)[:, 2] / self.turn).astype(np.int64), self.bins)
+        k = max(0, int(self.cfg.headings))
+        self.offsets = np.unique(np.mod(np.arange(-k, k + 1), self.bins))  # heading bins tried around a node's
+        self.offsets = np.sort(np.where(self.offsets > self.bins // 2, self.offsets - self.bins, self.offsets))
         c = self.cfg.cell
         self.lo = self.node_xy.min(0) - 2 * self.cfg.radius
         self.shape = tuple(np.ceil((self.node_xy.max(0) + 2 * self.cfg.radius - self.lo) / c).astype(int) + 1)
@@ -96,8 +105,8 @@ class ParticleLocaliser:
 
     def reset(self) -> None:
         n = len(self.node_xy)
-        offsets = np.repeat(np.array([-1, 0, 1]), n)
-        nodes = np.tile(np.arange(n), 3)
+        offsets = np.repeat(self.offsets, n)
+        nodes = np.tile(np.arange(n), len(self.offsets))
         self.x, self.y = self.node_xy[nodes, 0].copy(), self.node_xy[nodes, 1].copy()
         self.h = np.mod(self.node_bin[nodes] + offsets, self.bins)
         self.logw = np.zeros(len(nodes))
@@ -136,7 +145,7 @@ class ParticleLocaliser:
             worst = np.argpartition(self.logw, k)[:k]
             nodes = self.rng.integers(len(self.node_xy), size=k)
             self.x[worst], self.y[worst] = self.node_xy[nodes, 0], self.node_xy[nodes, 1]
-            self.h[worst] = np.mod(self.node_bin[nodes] + self.rng.integers(-1, 2, size=k), self.bins)
+            self.h[worst] = np.mod(self.node_bin[nodes] + self.offsets[self.rng.integers(len(self.offsets), size=k)], self.bins)
             self.logw[worst] = np.median(self.logw)
 
     def estimate(self) -> tuple[tuple[float, float, float], float]:
