@@ -252,7 +252,8 @@ def eval_(
     protocol: str = typer.Option("both", help="Start protocol: random, trajectory or both."),
     success: str = typer.Option("visible", help="visible (the paper: ends when the goal is visible within 1 m) or stop (Habitat: needs STOP)."),
     max_steps: int = typer.Option(500, help="Step budget per episode, the same for every method."),
-    max_episodes: int | None = typer.Option(None, help="Only the first N episodes per scene and protocol."),
+    max_episodes: int | None = typer.Option(None, help="Only N episodes per scene and protocol, spread evenly over its list."),
+    held_out: bool = typer.Option(False, "--held-out", help="With --max-episodes N: N other episodes per scene and protocol, none of those run without it (a validation set for choosing options)."),
     workers: int = typer.Option(0, help="Parallel worker processes (0: one per CPU core)."),
     batch: int = typer.Option(8, help="Episodes of a scene each worker steps together, networks batched (NOLO-H; same results as 1)."),
 ) -> None:
@@ -262,6 +263,8 @@ def eval_(
     run_dir, place_model or seed); a results folder that holds another spec under a name is refused."""
     _checked(_int("--max-steps", max_steps, 1, 100_000), _int("--max-episodes", max_episodes, 1),
              _int("--workers", workers, 0, MAX_WORKERS), _int("--batch", batch, 1, 64), _out_dir(out))
+    if held_out and max_episodes is None:
+        _fail("--held-out needs --max-episodes N: with every episode evaluated none is held out")
     from concurrent.futures.process import BrokenProcessPool
 
     from nolo.data.dataset import DatasetError
@@ -280,6 +283,7 @@ def eval_(
             max_episodes=max_episodes,
             workers=workers or _cpu_count(),
             batch=batch,
+            held_out=held_out,
         )
     except (ValueError, DatasetError) as exc:
         _fail(str(exc))

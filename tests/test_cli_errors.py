@@ -192,6 +192,7 @@ NUMBERS = [
     (["eval", "{data}", "--out", "{out}", "-m", "r=random", "--max-episodes", "0"], "--max-episodes"),
     (["eval", "{data}", "--out", "{out}", "-m", "r=random", "--max-steps", "0"], "--max-steps"),
     (["eval", "{data}", "--out", "{out}", "-m", "r=random", "--workers", "-3"], "--workers"),
+    (["eval", "{data}", "--out", "{out}", "-m", "r=random", "--held-out"], "--held-out needs --max-episodes"),
     (["benchmark", "{data}", "--out", "{out}", "--seeds", "0"], "--seeds"),
     (["benchmark", "{data}", "--out", "{out}", "--max-episodes", "0"], "--max-episodes"),
     (["benchmark", "{data}", "--out", "{out}", "--train-jobs", "-1"], "--train-jobs"),

@@ -117,3 +117,19 @@ def test_max_episodes_spreads_over_goal_objects():
     picked = spread_subset(episodes, 9)
     assert len(picked) == 9 and len({e.split("-")[0] for e in picked}) == 9
     assert spread_subset(episodes, None) == episodes and spread_subset(episodes[:3], 5) == episodes[:3]
+
+
+def test_held_out_episodes_are_as_many_others_spread_over_the_goal_objects():
+    from nolo.evaluation.scheduling import held_out_subset, pick_episodes, spread_subset
+
+    episodes = [f"o{o}-r{k}" for o in range(9) for k in range(10)]  # ordered by goal object
+    for n in (1, 3, 9, 45):
+        held = held_out_subset(episodes, n)
+        assert len(held) == n and not set(held) & set(spread_subset(episodes, n))
+        assert held == sorted(held, key=episodes.index)
+    assert len({e.split("-")[0] for e in held_out_subset(episodes, 9)}) == 9
+    assert held_out_subset(episodes[:4], 3) == [episodes[1]]  # only one is left
+    assert held_out_subset(episodes, 90) == []
+    assert pick_episodes(episodes, 3) == spread_subset(episodes, 3)
+    with pytest.raises(ValueError, match="held_out needs max_episodes"):
+        pick_episodes(episodes, None, held_out=True)

@@ -181,6 +181,26 @@ def test_a_policy_refused_when_it_is_built_leaves_no_results_folder(sim, tiny_ds
     assert not out.exists()
 
 
+def test_held_out_episodes_are_others_and_the_report_shows_only_this_call_s(sim, tiny_ds, tmp_path):
+    from nolo.evaluation import evaluate
+
+    scene = Dataset(tiny_ds).scene_ids()[0]
+    out, args = tmp_path / "res", dict(scene_ids=[scene], protocol="random", max_steps=5, max_episodes=1,
+                                       show_progress=False, sim=sim, maps=0, videos=0)
+    with pytest.raises(ValueError, match="held_out needs max_episodes"):
+        evaluate(tiny_ds, {"r": {"kind": "random"}}, out, **{**args, "max_episodes": None}, held_out=True)
+    assert not out.exists()
+    reported = {}
+    for held_out in (False, True):  # into one results folder
+        evaluate(tiny_ds, {"r": {"kind": "random"}}, out, **args, held_out=held_out)
+        info = json.loads((out / "evaluation.json").read_text())
+        assert info["held_out"] is held_out and info["episodes"] == 1
+        reported[held_out] = json.loads((out / "results.json").read_text())
+    ids = [r["episode_id"] for r in read_results(out / "results.jsonl")]
+    assert len(ids) == 2 and ids[0] != ids[1]
+    assert reported[False] != reported[True]
+
+
 def test_topological_policy_follows_the_context(tiny_ds):
     from nolo.evaluation.baselines import TopologicalPolicy, frame_features
 

@@ -11,6 +11,7 @@ from nolo.evaluation.methods import normalise_methods
 from nolo.evaluation.methods import parse_methods as parse_methods  # re-exported: nolo.evaluation imports it from here
 from nolo.evaluation.report import write_report
 from nolo.evaluation.runner import MAX_STEPS, PROTOCOLS, RunConfig, read_results, run_evaluation
+from nolo.evaluation.scheduling import pick_episodes
 from nolo.fileio import write_json
 from nolo.simulator.scenes import TEST_SPLITS as SCENE_TEST_SPLITS
 
@@ -75,6 +76,7 @@ def evaluate(
     max_episodes: int | None = None,
     chunk_size: int | None = None,
     batch: int = 8,
+    held_out: bool = False,
     maps: int = 6,
     videos: int = 1,
     show_progress: bool = True,
@@ -92,6 +94,9 @@ def evaluate(
     these names is refused; the report shows only the (method, seed) pairs of this call.
     batch: episodes of one scene each worker steps together, networks batched, for policies
         that can (NOLO-H); the results are those of one at a time (1).
+    held_out: with max_episodes N, N other episodes per scene and protocol, none of the N that
+        are evaluated without it (nolo.evaluation.scheduling.held_out_subset): choose options
+        on these and report the others. The report shows only the episodes of this call.
     maps, videos: sample episodes drawn on the floor plan, and shown as a video, per setting.
     Returns {"results": path, "index": path, "episodes": n, "scenes": [...]}.
     """
@@ -103,6 +108,8 @@ def evaluate(
     check_int("batch", batch, 1)
     check_int("maps", maps, 0)
     check_int("videos", videos, 0)
+    if held_out and max_episodes is None:
+        raise ValueError("held_out needs max_episodes N: with every episode evaluated none is held out")
     check_output_dir(out_dir, "results folder")
     methods = normalise_methods(methods)
     if protocol == "both":
@@ -121,7 +128,7 @@ def evaluate(
     created = not out_dir.exists()
     try:
         run_evaluation(dataset_root, methods, results, scenes, protocols, cfg, workers=workers, chunk_size=chunk_size,
-                       max_episodes=max_episodes, show_progress=show_progress, sim=sim)
+                       max_episodes=max_episodes, show_progress=show_progress, sim=sim, held_out=held_out)
     except BaseException:
         # a policy that cannot be built (a bad option value) fails in the workers: leave no empty folder behind
         if created and out_dir.is_dir() and not any(out_dir.iterdir()):
@@ -129,14 +136,17 @@ def evaluate(
         raise
     # report only what this call asked for: the file may hold other methods / settings too
     runs = method_seeds(methods)
+    ds = Dataset(dataset_root)
+    episodes = {(sid, p, e.episode_id) for sid in scenes for p in protocols
+                for e in pick_episodes(ds.scene(sid).episodes(p), max_episodes, held_out)}
     records = [r for r in read_results(results)
-               if (r["method"], int(r["seed"])) in runs and r["scene_id"] in scenes and r["protocol"] in protocols
+               if (r["method"], int(r["seed"])) in runs and (r["scene_id"], r["protocol"], r["episode_id"]) in episodes
                and r["success_mode"] == success and int(r["max_steps"]) == int(max_steps)]
     index = write_report(records, out_dir, dataset_root=dataset_root, maps=maps, videos=videos)
     # what this report was made from, beside it
     write_json(out_dir / "evaluation.json", {
         "dataset_root": str(dataset_root), "methods": normalise_methods(methods), "scenes": scenes,
         "protocols": list(protocols), "success": success, "max_steps": int(max_steps), "max_episodes": max_episodes,
-        "episodes": len(records),
+        "held_out": bool(held_out), "episodes": len(records),
     })
     return {"results": str(results), "index": str(index), "episodes": len(records), "scenes": scenes}

@@ -129,16 +129,44 @@ def _spawned(policy, n: int) -> list:
     return copies[:n]
 
 
+def _spread_indices(count: int, n: int | None) -> list[int]:
+    if not n or n >= count:
+        return list(range(count))
+    return [int(i) for i in np.unique(np.linspace(0, count - 1, n).round().astype(int))]
+
+
 def spread_subset(episodes: list, n: int | None) -> list:
     """n evenly spaced items of the list (all when n is None or >= its length), in order."""
-    if not n or n >= len(episodes):
-        return list(episodes)
-    idx = np.unique(np.linspace(0, len(episodes) - 1, n).round().astype(int))
-    return [episodes[i] for i in idx]
+    return [episodes[i] for i in _spread_indices(len(episodes), n)]
+
+
+def held_out_subset(episodes: list, n: int) -> list:
+    """n items of the list that `spread_subset(episodes, n)` does not pick, in order: the free
+    ones nearest the middles of n equal stretches of the list (fewer where too few are left).
+    Options chosen on these leave the `spread_subset` episodes, the ones reported, untouched."""
+    taken = set(_spread_indices(len(episodes), n))
+    free = [i for i in range(len(episodes)) if i not in taken]
+    picked: list[int] = []
+    for k in range(n):
+        if not free:
+            break
+        middle = (k + 0.5) * len(episodes) / n
+        picked.append(free.pop(min(range(len(free)), key=lambda j: abs(free[j] - middle))))
+    return [episodes[i] for i in sorted(picked)]
+
+
+def pick_episodes(episodes: list, n: int | None, held_out: bool = False) -> list:
+    """The episodes an evaluation runs: `spread_subset`, or with ``held_out`` `held_out_subset`."""
+    if held_out:
+        if not n:
+            raise ValueError("held_out needs max_episodes: with every episode evaluated none is held out")
+        return held_out_subset(episodes, n)
+    return spread_subset(episodes, n)
 
 
 def plan_tasks(dataset_root, methods: dict[str, Any], results_path: Path, scene_ids: list[str],
-               protocols: tuple[str, ...], cfg: RunConfig, chunk_size: int | None, max_episodes: int | None) -> tuple[list[dict], int]:
+               protocols: tuple[str, ...], cfg: RunConfig, chunk_size: int | None, max_episodes: int | None,
+               held_out: bool = False) -> tuple[list[dict], int]:
     """The tasks still to run and the number of episodes already in the results file.
 
     A task is one (method, seed, scene) with all its remaining episodes of every protocol, so a
@@ -165,7 +193,7 @@ def plan_tasks(dataset_root, methods: dict[str, Any], results_path: Path, scene_
                     raise ValueError(f"method {method!r} needs labels {labels!r}, missing for scene {sid} (run `nolo label`)")
                 todo = []
                 for protocol in protocols:
-                    eps = spread_subset(scene.episodes(protocol), max_episodes)
+                    eps = pick_episodes(scene.episodes(protocol), max_episodes, held_out)
                     left = [(protocol, e.episode_id) for e in eps
                             if (method, seed, protocol, cfg.success, cfg.max_steps, e.episode_id) not in done]
                     skipped += len(eps) - len(left)
@@ -190,12 +218,15 @@ def _scene_backends(dataset_root, scene_ids: list[str]) -> tuple:
 
 def run_evaluation(dataset_root, methods: dict[str, Any], results_path, scene_ids: list[str],
                    protocols=PROTOCOLS, cfg: RunConfig | None = None, workers: int = 1, chunk_size: int | None = None,
-                   max_episodes: int | None = None, show_progress: bool = True, sim=None) -> list[dict]:
+                   max_episodes: int | None = None, show_progress: bool = True, sim=None,
+                   held_out: bool = False) -> list[dict]:
     """Run every method on every episode not yet in `results_path`; return all its records.
 
     methods: {name: spec or [spec per training seed]} (see policies.make_policy).
     max_episodes: n episodes of each protocol per scene, spread evenly over the scene's list
         (which is ordered by goal object), so a quick run still covers every goal object.
+    held_out: with max_episodes, n other episodes per scene and protocol, none of those
+        (`held_out_subset`): a validation set for choosing options.
     sim: a simulator to use in this process when workers <= 1 (else each worker makes one).
     """
     from tqdm import tqdm
@@ -213,7 +244,8 @@ def run_evaluation(dataset_root, methods: dict[str, Any], results_path, scene_id
     results_path = Path(results_path)
     results_path.parent.mkdir(parents=True, exist_ok=True)
     repair_results(results_path)
-    tasks, skipped = plan_tasks(dataset_root, methods, results_path, scene_ids, protocols, cfg, chunk_size, max_episodes)
+    tasks, skipped = plan_tasks(dataset_root, methods, results_path, scene_ids, protocols, cfg, chunk_size, max_episodes,
+                                held_out)
     backends = _scene_backends(dataset_root, scene_ids)
     total = skipped + sum(len(ids) for t in tasks for ids in t["episodes"].values())
     bar = tqdm(total=total, initial=skipped, desc="evaluate", unit="ep", disable=not show_progress)
