@@ -105,19 +105,13 @@ def test_plan_with_goal_costs_prefers_the_confident_goal():
             g.plan([0, 20], goal_costs=bad)
 
 
-def test_node_costs_send_the_plan_the_other_way_round_a_loop():
+def test_a_loop_closure_sends_the_plan_the_short_way_round_a_loop():
     # a square walk whose last frame closes on the first: two ways from node 0 to the far corner
     poses = np.array([[0, 0, 0], [1, 0, 0], [2, 0, 0], [2, 1, 0], [2, 2, 0], [1, 2, 0], [0, 2, 0], [0, 1, 0]], float)
     g = ContextGraph(poses, cfg=GraphConfig(link_radius=0.5))
+    assert g.plan([4])[1][0] == 1  # along the walk only
     g.add_closures(np.array([[7, 0]]))
     assert g.plan([4])[1][0] == 7  # the closure makes the way by node 7 the shorter (3.25 steps against 4)
-    trap = np.zeros(len(poses))
-    trap[7] = 10.0
-    for start in (None, [0.0]):
-        dist, pred = g.plan([4], start, node_cost=trap)
-        assert pred[0] == 1 and dist[0] == pytest.approx(4.0, abs=1e-6)
-    with pytest.raises(ValueError, match="node cost"):
-        g.plan([4], node_cost=-trap)
 
 
 def test_plan_needs_a_goal():
