@@ -3,6 +3,7 @@
 import math
 
 import numpy as np
+import pytest
 
 from nolo.actions import Action
 from nolo.navigation.localisation import LocaliserConfig, ParticleLocaliser
@@ -74,3 +75,23 @@ def test_particles_start_at_the_nodes_headings_and_as_many_turns_either_side_as_
             node = np.argmin(np.hypot(loc.x[:, None] - nodes[None, :, 0], loc.y[:, None] - nodes[None, :, 1]), axis=1)
             off = np.mod(loc.h - node_bin[node] + bins // 2, bins) - bins // 2
             assert np.abs(off).max() <= min(headings, bins // 2)
+
+
+def test_a_refused_move_weighs_down_the_particles_that_face_along_the_walk():
+    """bump: a blocked forward move contradicts the particles whose step ahead is where the walk
+    went (the way was open there), not those facing off it; at 1 (off) it changes nothing."""
+    nodes = _square_walk()
+    loc = ParticleLocaliser(nodes, TURN, LocaliserConfig(bump=0.1, headings=0, reseed=0.0))
+    off = ParticleLocaliser(nodes, TURN, LocaliserConfig(bump=1.0, headings=0, reseed=0.0))
+    loc.move(Action.MOVE_FORWARD, blocked=True)
+    off.move(Action.MOVE_FORWARD, blocked=True)
+    assert not off.logw.any()
+    # every particle sits on a node facing the walk's way: the walk's next node is a step ahead
+    # (the last node of a side faces the corner, where the next side starts)
+    assert np.allclose(loc.logw[:-1], math.log(0.1))
+    loc.logw[:] = 0.0
+    loc.h = np.mod(loc.h - 3, loc.bins)  # a quarter turn right: out of the square, off the walk
+    loc.move(Action.MOVE_FORWARD, blocked=True)
+    assert not loc.logw.any()
+    with pytest.raises(ValueError, match="bump"):
+        ParticleLocaliser(nodes, TURN, LocaliserConfig(bump=0.0))

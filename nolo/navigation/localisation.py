@@ -16,6 +16,8 @@ nodes near it.
   pose, falling off with the distance (Gaussian) and halved one turn off the node's heading (a
   look-up in a grid filled once per step), plus a floor, so that one bad view cannot kill the
   right hypothesis.
+* A forward move the robot found refused weighs down the particles whose step ahead lies on
+  the walk, where the video went through (`bump`): they say the way was open.
 * Log weights are a leaky sum (`memory`): old evidence fades, so the filter can move on.
 * Each step the worst `reseed` share of particles restart at random nodes (relocalisation
   when lost: the robot may have entered the mapped part of the house only now).
@@ -56,12 +58,21 @@ class LocaliserConfig:
     turns either side of it (at half a circle's turns or more: every heading). Measured over 3
     seeds: 0 reaches 242 of 378 apartments goals, 1 241; every heading 23 against 27 of 45
     (docs/results.md)."""
+    bump: float = 0.05
+    """Likelihood of a refused forward move for a particle whose step ahead lies on the walk (the
+    video went through there, so the way was open): below 1 the particles that a bump
+    contradicts lose weight, and a robot steered into a wall by a wrong pose is placed again
+    sooner. 1: off. At 0.05 against off, over 3 seeds: 82 against 78 of the README's 135 random
+    starts, 82 against 79 of 135 held-out ones, 115 against 110 trajectory starts, 57 against 53
+    of 108 unseen-layout starts (docs/results.md)."""
 
 
 class ParticleLocaliser:
     def __init__(self, node_poses: np.ndarray, turn: float, cfg: LocaliserConfig | None = None,
                  rng: np.random.Generator | None = None):
         self.cfg = cfg or LocaliserConfig()
+        if not 0 < self.cfg.bump <= 1:
+            raise ValueError(f"localiser.bump must be in (0, 1] (1: off), got {self.cfg.bump}")
         self.turn = float(turn)
         self.bins = max(1, int(round(2 * math.pi / self.turn)))
         self.rng = rng or np.random.default_rng(0)
@@ -101,7 +112,20 @@ class ParticleLocaliser:
         cover = cover[order]
         first = np.flatnonzero(np.concatenate([[True], cover[1:] != cover[:-1]]))
         self.cover_cells, self.cover_starts = cover[first], first
+        self.walked = self._walked_cells() if self.cfg.bump < 1 else None
         self.reset()
+
+    def _walked_cells(self) -> np.ndarray:
+        """(grid) True in the cells the walk passed through: its nodes and the straight moves
+        between consecutive ones (a step or two apart), sampled every quarter step."""
+        xy = self.node_xy
+        d = np.diff(xy, axis=0)
+        moves = np.hypot(*d.T) <= 2.0
+        points = [xy] + [xy[:-1][moves] + t * d[moves] for t in (0.25, 0.5, 0.75)]
+        cells = np.floor((np.concatenate(points) - self.lo) / self.cfg.cell).astype(np.int64)
+        walked = np.zeros(self.shape, dtype=bool)
+        walked[cells[:, 0], cells[:, 1]] = True
+        return walked
 
     def reset(self) -> None:
         n = len(self.node_xy)
@@ -113,7 +137,15 @@ class ParticleLocaliser:
         self.steps = 0
 
     def move(self, action: int, blocked: bool) -> None:
-        """Apply one executed action to every particle."""
+        """Apply one executed action to every particle (and, with `bump`, weigh a refused move)."""
+        if action == Action.MOVE_FORWARD and blocked and self.walked is not None:
+            a = self.h * self.turn
+            ix = np.floor((self.x + np.cos(a) - self.lo[0]) / self.cfg.cell).astype(np.int64)
+            iy = np.floor((self.y + np.sin(a) - self.lo[1]) / self.cfg.cell).astype(np.int64)
+            inside = (ix >= 0) & (ix < self.shape[0]) & (iy >= 0) & (iy < self.shape[1])
+            contradicted = np.zeros(len(self.x), dtype=bool)
+            contradicted[inside] = self.walked[ix[inside], iy[inside]]
+            self.logw[contradicted] += math.log(max(self.cfg.bump, 1e-6))
         if action == Action.MOVE_FORWARD and not blocked:
             a = self.h * self.turn
             self.x += np.cos(a)
