@@ -95,3 +95,5 @@ def test_a_refused_move_weighs_down_the_particles_that_face_along_the_walk():
     assert not loc.logw.any()
     with pytest.raises(ValueError, match="bump"):
         ParticleLocaliser(nodes, TURN, LocaliserConfig(bump=0.0))
+    with pytest.raises(ValueError, match="headings must be >= 0"):
+        ParticleLocaliser(nodes, TURN, LocaliserConfig(headings=-1))

@@ -67,20 +67,26 @@ class LocaliserConfig:
     of 108 unseen-layout starts (docs/results.md)."""
 
 
+def check_localiser(cfg: LocaliserConfig) -> None:
+    """A one-line ValueError for a setting the localiser cannot run with."""
+    if not 0 < cfg.bump <= 1:
+        raise ValueError(f"localiser.bump must be in (0, 1] (1: off), got {cfg.bump}")
+    if cfg.headings < 0:
+        raise ValueError(f"localiser.headings must be >= 0 turns, got {cfg.headings}")
+
+
 class ParticleLocaliser:
     def __init__(self, node_poses: np.ndarray, turn: float, cfg: LocaliserConfig | None = None,
                  rng: np.random.Generator | None = None):
         self.cfg = cfg or LocaliserConfig()
-        if not 0 < self.cfg.bump <= 1:
-            raise ValueError(f"localiser.bump must be in (0, 1] (1: off), got {self.cfg.bump}")
+        check_localiser(self.cfg)
         self.turn = float(turn)
         self.bins = max(1, int(round(2 * math.pi / self.turn)))
         self.rng = rng or np.random.default_rng(0)
         self.node_xy = np.asarray(node_poses, float)[:, :2]
         self.node_bin = np.mod(np.rint(np.asarray(node_poses, float)[:, 2] / self.turn).astype(np.int64), self.bins)
-        k = max(0, int(self.cfg.headings))
-        self.offsets = np.unique(np.mod(np.arange(-k, k + 1), self.bins))  # heading bins tried around a node's
-        self.offsets = np.sort(np.where(self.offsets > self.bins // 2, self.offsets - self.bins, self.offsets))
+        k = min(int(self.cfg.headings), self.bins // 2)
+        self.offsets = np.arange(-k, k + 1)[-self.bins:]  # heading bins tried around a node's (-k and k: one bin at half a circle)
         c = self.cfg.cell
         self.lo = self.node_xy.min(0) - 2 * self.cfg.radius
         self.shape = tuple(np.ceil((self.node_xy.max(0) + 2 * self.cfg.radius - self.lo) / c).astype(int) + 1)
@@ -136,16 +142,20 @@ class ParticleLocaliser:
         self.logw = np.zeros(len(nodes))
         self.steps = 0
 
+    def _cells(self, x: np.ndarray, y: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Grid cell (ix, iy) of each point, and whether it lies on the grid."""
+        ix = np.floor((x - self.lo[0]) / self.cfg.cell).astype(np.int64)
+        iy = np.floor((y - self.lo[1]) / self.cfg.cell).astype(np.int64)
+        return ix, iy, (ix >= 0) & (ix < self.shape[0]) & (iy >= 0) & (iy < self.shape[1])
+
     def move(self, action: int, blocked: bool) -> None:
         """Apply one executed action to every particle (and, with `bump`, weigh a refused move)."""
         if action == Action.MOVE_FORWARD and blocked and self.walked is not None:
             a = self.h * self.turn
-            ix = np.floor((self.x + np.cos(a) - self.lo[0]) / self.cfg.cell).astype(np.int64)
-            iy = np.floor((self.y + np.sin(a) - self.lo[1]) / self.cfg.cell).astype(np.int64)
-            inside = (ix >= 0) & (ix < self.shape[0]) & (iy >= 0) & (iy < self.shape[1])
+            ix, iy, inside = self._cells(self.x + np.cos(a), self.y + np.sin(a))
             contradicted = np.zeros(len(self.x), dtype=bool)
             contradicted[inside] = self.walked[ix[inside], iy[inside]]
-            self.logw[contradicted] += math.log(max(self.cfg.bump, 1e-6))
+            self.logw[contradicted] += math.log(self.cfg.bump)
         if action == Action.MOVE_FORWARD and not blocked:
             a = self.h * self.turn
             self.x += np.cos(a)
@@ -165,9 +175,7 @@ class ParticleLocaliser:
             np.maximum.at(grid, self.node_cells[some].ravel(), (match[some, None] * self.node_weight).ravel())
         else:
             grid[self.cover_cells] = np.maximum.reduceat(match[self.cover_node] * self.cover_weight, self.cover_starts)
-        ix = np.floor((self.x - self.lo[0]) / cfg.cell).astype(np.int64)
-        iy = np.floor((self.y - self.lo[1]) / cfg.cell).astype(np.int64)
-        inside = (ix >= 0) & (ix < self.shape[0]) & (iy >= 0) & (iy < self.shape[1])
+        ix, iy, inside = self._cells(self.x, self.y)
         like = np.zeros(len(self.x))
         like[inside] = grid[(ix[inside] * self.shape[1] + iy[inside]) * self.bins + self.h[inside]]
         self.logw = cfg.memory * self.logw + np.log(like + cfg.floor)

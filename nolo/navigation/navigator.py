@@ -61,7 +61,7 @@ from nolo.actions import Action
 from nolo.fileio import content_digest
 from nolo.model.place_model import PairOutput
 from nolo.navigation.graph import ContextGraph, GraphConfig
-from nolo.navigation.localisation import LocaliserConfig, ParticleLocaliser
+from nolo.navigation.localisation import LocaliserConfig, ParticleLocaliser, check_localiser
 from nolo.navigation.obstacles import ObstacleMemory
 from nolo.navigation.odometry import wrap
 
@@ -406,8 +406,7 @@ class HierarchicalNavigator:
         if cfg.stall_window < 2 or cfg.escape_steps < 0 or cfg.goal_temperature <= 0 or cfg.arrive_steps < 0:
             raise ValueError(f"need stall_window >= 2, escape_steps >= 0, goal_temperature > 0 and arrive_steps >= 0, "
                              f"got {cfg.stall_window}, {cfg.escape_steps}, {cfg.goal_temperature}, {cfg.arrive_steps}")
-        if not 0 < cfg.localiser.bump <= 1:
-            raise ValueError(f"localiser.bump must be in (0, 1] (1: off), got {cfg.localiser.bump}")
+        check_localiser(cfg.localiser)
         if cfg.view_candidates < 0:
             raise ValueError(f"view_candidates must be >= 0 (0: every node), got {cfg.view_candidates}")
         if cfg.goal_advance < 0 or cfg.goal_colour < 0:
