@@ -581,3 +581,11 @@ def test_goal_object_refuses_a_missing_run_folder(tiny, tiny_place_model, tmp_pa
     assert_one_line_error(out, "holds no recorded episodes")
     out = run_script("goal_object.py", "localise", tmp_path / "none.safetensors", root)
     assert_one_line_error(out, "place model not found")
+
+
+def test_oracle_localisation_counts_escapes_that_follow_one_within_the_window():
+    probe = load_probe("oracle_localisation.py")
+    modes = ["navigate"] * 3 + ["escape"] * 4 + ["navigate"] * 5 + ["escape"] * 2 + ["navigate"] * 30 + ["escape"]
+    assert probe.count_escapes(modes, window=24) == (3, 1)  # 6 steps after the first: chained; 31 after: not
+    assert probe.count_escapes(modes, window=5) == (3, 0)
+    assert probe.count_escapes(["navigate"] * 10, window=24) == (0, 0)

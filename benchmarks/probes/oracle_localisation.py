@@ -18,7 +18,8 @@ below 100 % is what the rest costs.
                        (a perfect place recogniser); elsewhere not placed (it explores)
     --pose own         the navigator's own localisation (as `nolo eval`)
 
-Prints SR and the share of each navigator mode over the steps; `--json` keeps one record per
+Prints SR, the share of each navigator mode over the steps and how many escapes began while the
+progress check's window still held the last escape (`chained_escapes`); `--json` keeps one record per
 episode, and with `--trace` its steps too (what the escapes came after, where the robot stood).
 """
 
@@ -74,6 +75,22 @@ def map_pose(truth, node_truth: np.ndarray, node_map: np.ndarray, step: float, n
     mx, my, mh = node_map[k]
     return (mx + forward * math.cos(mh) - left * math.sin(mh), my + forward * math.sin(mh) + left * math.cos(mh),
             mh + (h - hk))
+
+
+def count_escapes(modes: list[str], window: int) -> tuple[int, int]:
+    """Escapes in an episode's per-step modes, and how many of them began at most ``window``
+    steps after the last escape's last step: the progress check's window still held that
+    escape's walk and the way back, so the stall it saw may be that round trip."""
+    escapes = chained = 0
+    last = None
+    for i, m in enumerate(modes):
+        if m != "escape":
+            continue
+        if last is None or last < i - 1:
+            escapes += 1
+            chained += last is not None and i - last <= window
+        last = i
+    return escapes, chained
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -164,12 +181,14 @@ def main(argv: list[str] | None = None) -> int:
             nav.node = None
             obs = sim.reset(Pose(*ep.start))
             success, modes, steps, trace = False, {}, 0, []
+            mode_list = []
             while steps < args.max_steps:
                 steps += 1
                 nav.truth = tuple(obs.pose)
                 a = nav.act(obs.frame)
                 m = nav.trace[-1]["mode"]
                 modes[m] = modes.get(m, 0) + 1
+                mode_list.append(m)
                 if args.trace:
                     t = nav.trace[-1]
                     trace.append({"mode": m, "action": int(a), "blocked": bool(t["blocked"]),
@@ -181,7 +200,9 @@ def main(argv: list[str] | None = None) -> int:
                 if sim.is_success(obs, ep.object_id):
                     success = True
                     break
+            escapes, chained = count_escapes(mode_list, nav.cfg.stall_window)
             rec = {"episode_id": ep.episode_id, "success": success, "steps": steps, "modes": modes,
+                   "escapes": escapes, "chained_escapes": chained,
                    # how far the start was from the walk: the map knows nothing off it
                    "start_to_walk_m": round(float(np.hypot(*(walk[:, :2] - np.asarray(ep.start[:2])).T).min()), 2)}
             if args.trace:
@@ -203,6 +224,9 @@ def main(argv: list[str] | None = None) -> int:
     print("| mode | share of steps (%) |\n|---|---|")
     for k, v in sorted(modes_all.items(), key=lambda kv: -kv[1]):
         print(f"| {k} | {100 * v / total:.1f} |")
+    escapes, chained = sum(r["escapes"] for r in records), sum(r["chained_escapes"] for r in records)
+    print(f"escapes: {escapes}, of which {chained} began within the progress check's window "
+          f"({nav.cfg.stall_window} steps) of the last one's end: that window held the escape's walk and the way back")
     return 0
 
 
