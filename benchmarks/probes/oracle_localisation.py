@@ -29,6 +29,7 @@ import argparse
 import json
 import math
 import sys
+from collections import Counter
 from pathlib import Path
 
 import numpy as np
@@ -180,14 +181,12 @@ def main(argv: list[str] | None = None) -> int:
             nav.node_truth = np.asarray(scene.poses)[nav.map["graph"].frames]
             nav.node = None
             obs = sim.reset(Pose(*ep.start))
-            success, modes, steps, trace = False, {}, 0, []
-            mode_list = []
+            success, steps, trace, mode_list = False, 0, [], []
             while steps < args.max_steps:
                 steps += 1
                 nav.truth = tuple(obs.pose)
                 a = nav.act(obs.frame)
                 m = nav.trace[-1]["mode"]
-                modes[m] = modes.get(m, 0) + 1
                 mode_list.append(m)
                 if args.trace:
                     t = nav.trace[-1]
@@ -200,6 +199,7 @@ def main(argv: list[str] | None = None) -> int:
                 if sim.is_success(obs, ep.object_id):
                     success = True
                     break
+            modes = dict(Counter(mode_list))
             escapes, chained = count_escapes(mode_list, nav.cfg.stall_window)
             rec = {"episode_id": ep.episode_id, "success": success, "steps": steps, "modes": modes,
                    "escapes": escapes, "chained_escapes": chained,
