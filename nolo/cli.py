@@ -265,10 +265,9 @@ def eval_(
              _int("--workers", workers, 0, MAX_WORKERS), _int("--batch", batch, 1, 64), _out_dir(out))
     if held_out and max_episodes is None:
         _fail("--held-out needs --max-episodes N: with every episode evaluated none is held out")
-    from concurrent.futures.process import BrokenProcessPool
-
     from nolo.data.dataset import DatasetError
     from nolo.evaluation import evaluate, parse_methods
+    from nolo.evaluation.scheduling import WorkersDiedError
 
     try:
         result = evaluate(
@@ -287,9 +286,8 @@ def eval_(
         )
     except (ValueError, DatasetError) as exc:
         _fail(str(exc))
-    except BrokenProcessPool:
-        _fail(f"an evaluation worker process died (killed, out of memory or crashed); the finished episodes "
-              f"are kept in {out / 'results.jsonl'}: run the same command again to resume")
+    except WorkersDiedError as exc:
+        _fail(str(exc))
     typer.echo(f"{result['episodes']} episodes; report {result['index']}")
 
 
@@ -317,6 +315,7 @@ def benchmark(
              _int("--train-jobs", train_jobs, 0, MAX_WORKERS), _out_dir(out))
     from nolo.benchmark import BASELINES, METHODS, BenchmarkConfig, run_benchmark
     from nolo.data.dataset import DatasetError
+    from nolo.evaluation.scheduling import WorkersDiedError
 
     cfg = BenchmarkConfig(
         families=tuple(family or ("apartments", "buildings")),
@@ -335,7 +334,7 @@ def benchmark(
     )
     try:
         result = run_benchmark(dataset, out, cfg, log=typer.echo)
-    except (ValueError, DatasetError) as exc:
+    except (ValueError, DatasetError, WorkersDiedError) as exc:
         _fail(str(exc))
     typer.echo(f"tables: {result['markdown']}")
 

@@ -399,15 +399,16 @@ def test_help_and_messages_say_what_is_true(test_dataset):
         assert name in line and name in helptext, name
 
 
-def test_a_dead_evaluation_worker_is_one_line_that_says_how_to_resume(tmp_path, monkeypatch):
-    from concurrent.futures.process import BrokenProcessPool
-
+def test_dead_evaluation_workers_are_one_line_that_says_how_to_resume(tmp_path, monkeypatch):
     import nolo.evaluation
+    from nolo.evaluation.scheduling import WorkersDiedError
 
-    def dies(*args, **kwargs):
-        raise BrokenProcessPool("A process in the process pool was terminated abruptly")
+    out = tmp_path / "results"
+
+    def dies(*args, **kwargs):  # as run_evaluation gives up after its restarts
+        raise WorkersDiedError(f"evaluation workers died 3 times (terminated abruptly); the 4 finished episodes are "
+                               f"kept in {out / 'results.jsonl'}: run the same command again to resume")
 
     monkeypatch.setattr(nolo.evaluation, "evaluate", dies)
-    out = tmp_path / "results"
-    line = assert_one_line_error(["eval", tmp_path, "--out", out, "-m", "R=random"], match="worker process died")
+    line = assert_one_line_error(["eval", tmp_path, "--out", out, "-m", "R=random"], match="workers died 3 times")
     assert "run the same command again to resume" in line and str(out / "results.jsonl") in line

@@ -148,6 +148,28 @@ def test_parallel_workers_match_one_process(sim, tiny_ds, first_run, tmp_path):
         json.loads(line)  # whole lines only
 
 
+def test_a_worker_that_dies_is_started_again_and_the_episodes_come_out_the_same(sim, tiny_ds, first_run, tmp_path):
+    """A worker killed mid-run (a native crash) loses only its episode in progress: the workers
+    start again for the rest, and every episode's record is the one a single process gives.
+    Workers that keep dying end the run with a one-line error that keeps what was finished."""
+    _, records = first_run
+    scene = Dataset(tiny_ds).scene_ids()[0]
+
+    def crashing(marker: str, crashes: int) -> dict:
+        return {"random": {"kind": "import", "factory": "tests.helpers.crashing:CrashingPolicy", "seed": 3,
+                           "marker": str(tmp_path / marker), "crashes": crashes}}
+
+    run = {"protocols": ("trajectory",), "cfg": RunConfig(max_steps=30), "max_episodes": 2, "workers": 2,
+           "chunk_size": 1, "show_progress": False}
+    with pytest.warns(RuntimeWarning, match="an evaluation worker died"):
+        par = run_evaluation(tiny_ds, crashing("once", 1), tmp_path / "p.jsonl", [scene], **run)
+    assert (tmp_path / "once").read_text() == "1"
+    one = {(r["protocol"], r["episode_id"]): r["path"] for r in records if r["method"] == "random" and r["protocol"] == "trajectory"}
+    assert {(r["protocol"], r["episode_id"]): r["path"] for r in par} == one
+    with pytest.warns(RuntimeWarning), pytest.raises(RuntimeError, match=r"workers died 3 times .* run the same command again to resume"):
+        run_evaluation(tiny_ds, crashing("always", 99), tmp_path / "q.jsonl", [scene], **run)
+
+
 def test_bad_inputs_are_one_line_errors(tiny_ds, tmp_path):
     scene = Dataset(tiny_ds).scene_ids()[0]
     with pytest.raises(ValueError, match="unknown start protocol"):

@@ -11,6 +11,8 @@ every finished episode to the results store (nolo.evaluation.results).
 from __future__ import annotations
 
 import json
+import warnings
+from concurrent.futures.process import BrokenProcessPool
 from dataclasses import asdict
 from pathlib import Path
 from typing import Any
@@ -25,6 +27,15 @@ from nolo.evaluation.results import append_result, read_results, repair_results,
 from nolo.workers import report_progress, run_in_workers
 
 _state: dict[str, Any] = {}
+
+WORKER_RESTARTS = 2
+"""Times the workers are started again after one of them died (a native crash, killed for
+memory): the episodes already appended are kept, and the rest run again from their start
+(an episode's result depends only on its seed, not on which worker runs it)."""
+
+
+class WorkersDiedError(RuntimeError):
+    """The evaluation workers died `WORKER_RESTARTS` + 1 times; the finished episodes are kept."""
 
 
 def _worker_init(backends: tuple = ()) -> None:
@@ -256,8 +267,23 @@ def run_evaluation(dataset_root, methods: dict[str, Any], results_path, scene_id
             for t in tasks:
                 run_chunk(t, sim=sim, progress=bar.update)
         else:
-            run_in_workers(run_chunk, [(t,) for t in tasks], workers, initializer=_worker_init, initargs=(backends,),
-                           on_progress=bar.update)
+            for restart in range(WORKER_RESTARTS + 1):
+                try:
+                    run_in_workers(run_chunk, [(t,) for t in tasks], workers, initializer=_worker_init,
+                                   initargs=(backends,), on_progress=bar.update)
+                    break
+                except BrokenProcessPool as exc:
+                    repair_results(results_path)  # the line a dying worker was writing, if any
+                    tasks, skipped = plan_tasks(dataset_root, methods, results_path, scene_ids, protocols, cfg,
+                                                chunk_size, max_episodes, held_out)
+                    if restart == WORKER_RESTARTS:
+                        raise WorkersDiedError(
+                            f"evaluation workers died {restart + 1} times ({exc}); the {skipped} finished episodes are "
+                            f"kept in {results_path}: run the same command again to resume") from None
+                    warnings.warn(f"an evaluation worker died ({exc}); the {skipped} finished episodes are kept, "
+                                  f"starting the workers again for the other {total - skipped}", RuntimeWarning, stacklevel=2)
+                    bar.n = skipped
+                    bar.refresh()
     finally:
         bar.close()
     return read_results(results_path)
