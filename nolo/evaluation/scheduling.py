@@ -267,23 +267,31 @@ def run_evaluation(dataset_root, methods: dict[str, Any], results_path, scene_id
             for t in tasks:
                 run_chunk(t, sim=sim, progress=bar.update)
         else:
-            for restart in range(WORKER_RESTARTS + 1):
-                try:
-                    run_in_workers(run_chunk, [(t,) for t in tasks], workers, initializer=_worker_init,
-                                   initargs=(backends,), on_progress=bar.update)
-                    break
-                except BrokenProcessPool as exc:
-                    repair_results(results_path)  # the line a dying worker was writing, if any
-                    tasks, skipped = plan_tasks(dataset_root, methods, results_path, scene_ids, protocols, cfg,
-                                                chunk_size, max_episodes, held_out)
-                    if restart == WORKER_RESTARTS:
-                        raise WorkersDiedError(
-                            f"evaluation workers died {restart + 1} times ({exc}); the {skipped} finished episodes are "
-                            f"kept in {results_path}: run the same command again to resume") from None
-                    warnings.warn(f"an evaluation worker died ({exc}); the {skipped} finished episodes are kept, "
-                                  f"starting the workers again for the other {total - skipped}", RuntimeWarning, stacklevel=2)
-                    bar.n = skipped
-                    bar.refresh()
+            def replan() -> tuple[list[dict], int]:
+                return plan_tasks(dataset_root, methods, results_path, scene_ids, protocols, cfg, chunk_size,
+                                  max_episodes, held_out)
+
+            _run_restarting(tasks, replan, workers, backends, bar, results_path, total)
     finally:
         bar.close()
     return read_results(results_path)
+
+
+def _run_restarting(tasks: list[dict], replan, workers: int, backends: tuple, bar, results_path: Path, total: int) -> None:
+    """`run_chunk` over the tasks in worker processes; when a worker dies, the workers start again
+    on ``replan()``'s tasks (the episodes not yet in the results file), `WORKER_RESTARTS` times."""
+    for restart in range(WORKER_RESTARTS + 1):
+        try:
+            run_in_workers(run_chunk, [(t,) for t in tasks], workers, initializer=_worker_init, initargs=(backends,),
+                           on_progress=bar.update)
+            return
+        except BrokenProcessPool as exc:
+            repair_results(results_path)  # the line a dying worker was writing, if any
+            tasks, done = replan()
+            if restart == WORKER_RESTARTS:
+                raise WorkersDiedError(f"evaluation workers died {restart + 1} times ({exc}); the {done} finished "
+                                       f"episodes are kept in {results_path}: run the same command again to resume") from None
+            warnings.warn(f"an evaluation worker died ({exc}); the {done} finished episodes are kept, starting the "
+                          f"workers again for the other {total - done}", RuntimeWarning, stacklevel=3)
+            bar.n = done
+            bar.refresh()
