@@ -1,7 +1,7 @@
 """What would NOLO-H reach if it always knew where it is on its map? Closed loop, the pose from the truth.
 
     .venv/bin/python benchmarks/probes/oracle_localisation.py PLACE_MODEL DATASET
-        [--split unseen_room] [--protocol random] [--max-episodes 3] [--pose truth]
+        [--split unseen_room] [--protocol random] [--max-episodes 3] [--pose truth] [--goal truth]
         [--max-steps 500] [--seed 0] [--feature-cache DIR] [--set plan_around=false ...] [--json out.jsonl [--trace]]
 
 Runs NOLO-H's episodes (the same as `nolo eval --split S --protocol P --max-episodes N`, the
@@ -17,6 +17,10 @@ below 100 % is what the rest costs.
     --pose truth-near  the truth only where a context frame was taken within 1 m and 45 deg
                        (a perfect place recogniser); elsewhere not placed (it explores)
     --pose own         the navigator's own localisation (as `nolo eval`)
+
+    --goal truth       the goal nodes from the truth too: the nodes whose frame was taken inside
+                       the goal's success region (most of the object in view first), else the 12
+                       nearest that show it; what goal localisation costs
 
 Prints SR, the share of each navigator mode over the steps and how many escapes began while the
 progress check's window still held the last escape (`chained_escapes`); `--json` keeps one record per
@@ -78,6 +82,31 @@ def map_pose(truth, node_truth: np.ndarray, node_map: np.ndarray, step: float, n
             mh + (h - hk))
 
 
+def true_goal_nodes(nav, scene, object_id: int, most: int = 12) -> None:
+    """Replace the navigator's goal nodes by the truth's: the nodes whose frames were taken in the
+    object's success region (more of the object in view first), or where none was, the ``most``
+    nearest that show it (none: the goal is not in the video). Planned over as the navigator's own."""
+    col = scene.object_column(object_id)
+    frames = nav.map["graph"].frames
+    region = scene.success_region()[frames, col]
+    shown = scene.visible()[frames, col]
+    pixels = scene.visible_pixels[frames, col].astype(np.float64)
+    dist = scene.distances[frames, col]
+    if region.any():
+        cand = np.flatnonzero(region)
+        cand = cand[np.argsort(-pixels[cand])][:most]
+    else:
+        cand = np.flatnonzero(shown)
+        cand = cand[np.argsort(dist[cand])][:most]
+    scores = np.full(len(frames), 1e-9)
+    scores[cand] = 1.0
+    nav.goal_nodes, nav.goal_scores = cand.astype(np.int64), scores
+    nav.goal_confidence = np.ones(len(cand))
+    nav.goal_in_video = len(cand) > 0
+    nav.given_up = set()
+    nav._replan()
+
+
 def count_escapes(modes: list[str], window: int) -> tuple[int, int]:
     """Escapes in an episode's per-step modes, and how many of them began at most ``window``
     steps after the last escape's last step: the progress check's window still held that
@@ -102,6 +131,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--protocol", default="random", choices=("random", "trajectory"))
     ap.add_argument("--max-episodes", type=int, default=3, help="per scene, spread as `nolo eval` spreads them")
     ap.add_argument("--pose", default="truth", choices=("truth", "truth-near", "own"))
+    ap.add_argument("--goal", default="own", choices=("own", "truth"),
+                    help="truth: the goal nodes are the nodes whose frames were taken in the goal's success region")
     ap.add_argument("--max-steps", type=int, default=500)
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--labels", default="dis", help="label set of the context videos")
@@ -180,6 +211,8 @@ def main(argv: list[str] | None = None) -> int:
             nav.reset(frames, goal, labels.actions, seed=episode_seed(ep.episode_id, args.seed), context_static=labels.static)
             nav.node_truth = np.asarray(scene.poses)[nav.map["graph"].frames]
             nav.node = None
+            if args.goal == "truth":
+                true_goal_nodes(nav, scene, ep.object_id)
             obs = sim.reset(Pose(*ep.start))
             success, steps, trace, mode_list = False, 0, [], []
             while steps < args.max_steps:
@@ -219,7 +252,7 @@ def main(argv: list[str] | None = None) -> int:
     n = len(records)
     sr = 100 * sum(r["success"] for r in records) / max(1, n)
     total = sum(modes_all.values())
-    print(f"{n} episodes ({args.split}, {args.protocol}), pose: {args.pose}, options: {overrides or 'defaults'}")
+    print(f"{n} episodes ({args.split}, {args.protocol}), pose: {args.pose}, goal: {args.goal}, options: {overrides or 'defaults'}")
     print(f"SR {sr:.2f} %")
     print("| mode | share of steps (%) |\n|---|---|")
     for k, v in sorted(modes_all.items(), key=lambda kv: -kv[1]):
