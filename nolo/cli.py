@@ -407,6 +407,32 @@ def train_place(
         _fail(str(exc))
 
 
+@app.command("train-object")
+def train_object(
+    data: list[Path] = typer.Option(..., "--data", "-d", help="Dataset folder(s) collected by `nolo collect` (repeatable): their object annotations are the labels."),
+    out: Path = typer.Option(..., "--out", "-o", help="Goal-object head file to write (.safetensors)."),
+    steps: int = typer.Option(1500, help="Optimiser updates (>= 1)."),
+    seed: int = typer.Option(0, help="Seed of the initialisation and the draws."),
+    split: str = typer.Option("train", help="Scenes of this split of every dataset."),
+    image_size: int = typer.Option(128, help="Side (px) frames are resized to before the frozen encoder: the place model's (32..512)."),
+) -> None:
+    """Train the goal-object head behind NOLO-H's STOP (`stop_object`) on annotated scenes."""
+    from nolo.data.dataset import DatasetError
+    from nolo.training.goal_object import train_goal_object_head
+    from nolo.validation import check_int, check_output_file
+
+    try:
+        check_int("--steps", steps, 1)
+        check_int("--image-size", image_size, 32, 512)
+        for d in data:
+            if not d.is_dir():
+                raise ValueError(f"dataset folder not found: {d}")
+        check_output_file(out, "--out")
+        train_goal_object_head([str(d) for d in data], out, steps=steps, seed=seed, split=split, image_size=image_size)
+    except (ValueError, DatasetError) as exc:
+        _fail(str(exc))
+
+
 @app.command("export")
 def export(
     run: Path = typer.Argument(..., help="A training run folder."),

@@ -376,6 +376,9 @@ def test_clear_errors_come_before_any_folder_or_file(test_dataset, tmp_path):
         (["train-place", "--data", test_dataset, "--out", out / "p.safetensors", "--pixel-size", "40"], "--pixel-size must be a multiple of 16"),
         (["train-place", "--data", test_dataset, "--out", out / "p.safetensors", "--pixel-steps", "-1"], "--pixel-steps must be >= 0"),
         (["train-place", "--data", test_dataset, "--out", out / "p.safetensors", "--free-steps", "-1"], "--free-steps must be >= 0"),
+        (["train-object", "--data", test_dataset, "--out", out / "o.safetensors", "--steps", "0"], "--steps must be >= 1"),
+        (["train-object", "--data", test_dataset, "--out", out / "o.safetensors", "--split", "nope"], "no nope scenes in"),
+        (["train-object", "--data", out / "missing", "--out", out / "o.safetensors"], "dataset folder not found"),
     ]
     for args, match in cases:
         assert_one_line_error(args, match=match)

@@ -526,3 +526,42 @@ def test_the_goal_detector_is_sure_of_the_goal_s_views_and_stops_after_a_run_of_
         HierarchicalNavigator(place_model[0], stop_detect=0.9)
     with pytest.raises(ValueError, match="stop_detect_steps"):
         HierarchicalNavigator(place_model[0], goal_detector=8, stop_detect_steps=0)
+
+
+def test_goal_object_head_trains_on_the_annotations_and_stops_in_the_success_region(place_model, two_room_data, tmp_path):
+    """The goal-object head (nolo.model.goal_object): trained on the scenes' object annotations tells the
+    frames that show the goal's object from the rest, and `stop_object` STOPs on a view it puts
+    inside the success region, not on one far from it."""
+    import torch
+    from sklearn.metrics import roc_auc_score
+
+    from nolo.actions import Action
+    from nolo.model.encoders import build_goal_encoder
+    from nolo.model.goal_object import load_goal_object_head
+    from nolo.navigation import HierarchicalNavigator
+    from nolo.training.goal_object import scene_pairs, train_goal_object_head
+
+    path = tmp_path / "object.safetensors"
+    summary = train_goal_object_head([two_room_data], path, steps=100, seed=0, split=None, image_size=64, log=lambda *_: None)
+    assert summary["scenes"] == 1 and summary["image_size"] == 64
+    head = load_goal_object_head(path)
+    scene = Dataset(two_room_data).scenes()[0]
+    views, goals, labels = scene_pairs(scene, build_goal_encoder("efficientnet_lite0", None), 64,
+                                       two_room_data / ".nolo_cache" / "features")
+    with torch.no_grad():
+        p = torch.sigmoid(head(views, goals[0].expand(len(views), -1))).numpy()
+    assert roc_auc_score(labels[0, :, 0].numpy(), p[:, 0]) > 0.8
+    frames, lab = scene.frames(), scene.labels("ground_truth")
+    nav = HierarchicalNavigator(place_model[0], object_head=str(path), stop_object=0.5)
+    nav.reset(frames, scene.goal_image(scene.goals[0]), lab.actions, context_static=lab.static, seed=0)
+    inside, outside = int(np.argmax(p[:, 1])), int(np.argmin(p[:, 1]))
+    assert nav.act(frames[outside]) != Action.STOP and nav.trace[-1]["object_region"] < 0.5
+    nav.executed(int(Action.TURN_LEFT))
+    assert nav.act(frames[inside]) == Action.STOP and nav.trace[-1]["object_region"] >= 0.5
+    with pytest.raises(ValueError, match="needs an object_head"):
+        HierarchicalNavigator(place_model[0], stop_object=0.5)
+    with pytest.raises(ValueError, match="goal-object head not found"):
+        HierarchicalNavigator(place_model[0], object_head=str(tmp_path / "missing.safetensors"))
+    (tmp_path / "bad.safetensors").write_bytes(b"not a safetensors file")
+    with pytest.raises(ValueError, match="cannot read goal-object head"):
+        load_goal_object_head(tmp_path / "bad.safetensors")

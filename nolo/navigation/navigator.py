@@ -212,6 +212,17 @@ class NavigatorConfig:
     stop_detect_steps: int = 3
     """Views in a row the goal detector must be sure of before STOP (one sure view is often a
     look-alike passing by)."""
+    object_head: str = ""
+    """A goal-object head (`nolo train-object`, nolo.model.goal_object; empty: none). Its
+    P(view inside the goal's success region) is traced as `object_region`, and STOPs at `stop_object`."""
+    stop_object: float = 2.0
+    """With `object_head`: arrive (`arrive_steps` more steps straight on, then STOP) when its
+    P(in the success region) reaches this and the view's centred cosine to the goal image
+    reaches `stop_object_cos` (above 1, the default: never)."""
+    stop_object_cos: float = -1.0
+    """The cosine gate of `stop_object`."""
+    object_arrive_steps: int = 0
+    """Steps straight on after `stop_object` fires, before the STOP."""
     arrive_steps: int = 3
     """... it walks this many more steps straight on (a blocked move ends them early: the
     object, or what stands in front of it), then STOPs."""
@@ -427,6 +438,16 @@ class HierarchicalNavigator:
             torch.set_num_threads(int(num_threads))
         self.model = load_place_model(place_model)
         self.mcfg = self.model.cfg
+        self.object_head = None
+        if cfg.object_head:
+            from nolo.model.goal_object import load_goal_object_head
+
+            self.object_head = load_goal_object_head(cfg.object_head)
+            if self.object_head.image_size != self.mcfg.image_size:
+                raise ValueError(f"object_head {cfg.object_head} was trained on {self.object_head.image_size} px features, "
+                                 f"the place model's are {self.mcfg.image_size} px")
+        elif cfg.stop_object <= 1:
+            raise ValueError(f"stop_object={cfg.stop_object} needs an object_head")
         self.uses_pixels = cfg.view_match.startswith("pixels") or cfg.goal_match.startswith("pixels")
         if self.uses_pixels and self.model.pixels is None:
             which = "view_match" if cfg.view_match.startswith("pixels") else "goal_match"
@@ -933,6 +954,9 @@ class HierarchicalNavigator:
         goal_cos = float(unit @ self.goal_unit)
         step = {"blocked": blocked, "margin": round(float(self.margin), 2), "goal_cos": round(goal_cos, 4),
                 "view_match": round(self.match_max, 4)}
+        if self.object_head is not None:
+            logit = self.object_head(unit[None], self.goal_unit[None])[0, 1]
+            step["object_region"] = round(float(torch.sigmoid(logit)), 4)
         if self.detector is not None:
             w, b = self.detector
             step["goal_detect"] = round(float(1 / (1 + np.exp(-(float(unit.numpy() @ w) + b)))), 4)
@@ -1011,6 +1035,9 @@ class HierarchicalNavigator:
             return int(Action.STOP), "stop"
         if self.arriving < 0 and goal_cos >= cfg.stop_cosine:
             self.arriving = cfg.arrive_steps
+        if (self.arriving < 0 and step.get("object_region", 0.0) >= cfg.stop_object
+                and goal_cos >= cfg.stop_object_cos):
+            self.arriving = cfg.object_arrive_steps
         if self.arriving >= 0:  # the goal view matched: a few steps closer, then STOP
             if self.arriving == 0 or blocked:
                 return int(Action.STOP), "stop"
