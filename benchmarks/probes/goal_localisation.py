@@ -162,7 +162,7 @@ def main(argv: list[str] | None = None) -> int:
     print("| matcher | matched frame in the success region (%) | goal object in view (%) | within 1.5 m of the goal image (%) |")
     print("|---|---|---|---|")
     for name, rows in results.items():
-        if "/" in name:
+        if name.endswith(("/own", "/foreign")):  # "goal not in this video" scores, below
             continue
         r = 100 * np.concatenate(rows).mean(0)
         print(f"| {name} | {r[0]:.1f} | {r[1]:.1f} | {r[2]:.1f} |")
