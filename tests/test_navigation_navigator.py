@@ -560,6 +560,8 @@ def test_goal_object_head_trains_on_the_annotations_and_stops_in_the_success_reg
     assert nav.act(frames[inside]) == Action.STOP and nav.trace[-1]["object_region"] >= 0.5
     with pytest.raises(ValueError, match="needs an object_head"):
         HierarchicalNavigator(place_model[0], stop_object=0.5)
+    with pytest.raises(ValueError, match="object_arrive_steps must be >= 0"):
+        HierarchicalNavigator(place_model[0], object_arrive_steps=-1)
     with pytest.raises(ValueError, match="goal-object head not found"):
         HierarchicalNavigator(place_model[0], object_head=str(tmp_path / "missing.safetensors"))
     (tmp_path / "bad.safetensors").write_bytes(b"not a safetensors file")

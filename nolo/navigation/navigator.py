@@ -216,13 +216,16 @@ class NavigatorConfig:
     """A goal-object head (`nolo train-object`, nolo.model.goal_object; empty: none). Its
     P(view inside the goal's success region) is traced as `object_region`, and STOPs at `stop_object`."""
     stop_object: float = 2.0
-    """With `object_head`: arrive (`arrive_steps` more steps straight on, then STOP) when its
-    P(in the success region) reaches this and the view's centred cosine to the goal image
-    reaches `stop_object_cos` (above 1, the default: never)."""
+    """With `object_head`: arrive (`object_arrive_steps` more steps straight on, then STOP) when
+    its P(in the success region) reaches this and the view's centred cosine to the goal image
+    reaches `stop_object_cos` (above 1, the default: never). For the Habitat rule (`--success
+    stop`) 0.9 with stop_object_cos=0.4, object_arrive_steps=2: 37.0 % of the README's random
+    starts with 5.2 % false STOPs, against 25.2 % for the goal detector (3 seeds; docs/results.md)."""
     stop_object_cos: float = -1.0
-    """The cosine gate of `stop_object`."""
+    """The cosine gate of `stop_object` (-1: none)."""
     object_arrive_steps: int = 0
-    """Steps straight on after `stop_object` fires, before the STOP."""
+    """Steps straight on after `stop_object` fires, before the STOP: the head is sure from 1-2 m,
+    the success region ends at 1 m."""
     arrive_steps: int = 3
     """... it walks this many more steps straight on (a blocked move ends them early: the
     object, or what stands in front of it), then STOPs."""
@@ -417,6 +420,8 @@ class HierarchicalNavigator:
         if cfg.stall_window < 2 or cfg.escape_steps < 0 or cfg.goal_temperature <= 0 or cfg.arrive_steps < 0:
             raise ValueError(f"need stall_window >= 2, escape_steps >= 0, goal_temperature > 0 and arrive_steps >= 0, "
                              f"got {cfg.stall_window}, {cfg.escape_steps}, {cfg.goal_temperature}, {cfg.arrive_steps}")
+        if cfg.object_arrive_steps < 0:
+            raise ValueError(f"object_arrive_steps must be >= 0, got {cfg.object_arrive_steps}")
         check_localiser(cfg.localiser)
         if cfg.view_candidates < 0:
             raise ValueError(f"view_candidates must be >= 0 (0: every node), got {cfg.view_candidates}")
