@@ -15,6 +15,8 @@ from __future__ import annotations
 import torch
 from torch import nn
 
+ENCODER = "efficientnet_lite0"
+"""The frozen encoder (nolo.model.encoders) whose features the head reads, as the place model's default."""
 FEATURE_DIM = 1280
 
 
@@ -36,8 +38,9 @@ class GoalObjectHead(nn.Module):
 
 
 def load_goal_object_head(path) -> GoalObjectHead:
-    """A head from its safetensors file, in eval mode, with ``image_size`` (the side, pixels, of
-    the frames its features were taken at); a one-line ValueError for a missing or unreadable file."""
+    """A head from its safetensors file, in eval mode, with ``encoder`` and ``image_size`` (the
+    encoder and the side, pixels, of the frames its features were taken with); a one-line
+    ValueError for a missing or unreadable file."""
     import json
     from pathlib import Path
 
@@ -54,5 +57,7 @@ def load_goal_object_head(path) -> GoalObjectHead:
         head.load_state_dict(state)
     except Exception as exc:  # noqa: BLE001 - a damaged or foreign file, said in one line
         raise ValueError(f"cannot read goal-object head {path}: {type(exc).__name__}: {exc}") from None
-    head.image_size = int(json.loads(meta.get("train", "{}")).get("image_size", 128))
+    train = json.loads(meta.get("train", "{}"))
+    head.image_size = int(train.get("image_size", 128))
+    head.encoder = str(train.get("encoder", ENCODER))
     return head.eval()

@@ -448,9 +448,10 @@ class HierarchicalNavigator:
             from nolo.model.goal_object import load_goal_object_head
 
             self.object_head = load_goal_object_head(cfg.object_head)
-            if self.object_head.image_size != self.mcfg.image_size:
-                raise ValueError(f"object_head {cfg.object_head} was trained on {self.object_head.image_size} px features, "
-                                 f"the place model's are {self.mcfg.image_size} px")
+            head, place = (self.object_head.encoder, self.object_head.image_size), (self.mcfg.encoder, self.mcfg.image_size)
+            if head != place:
+                raise ValueError(f"object_head {cfg.object_head} reads {head[0]} features at {head[1]} px, "
+                                 f"the place model's are {place[0]} at {place[1]} px")
         elif cfg.stop_object <= 1:
             raise ValueError(f"stop_object={cfg.stop_object} needs an object_head")
         self.uses_pixels = cfg.view_match.startswith("pixels") or cfg.goal_match.startswith("pixels")

@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import torch
 
-from nolo.model.goal_object import GoalObjectHead
+from nolo.model.goal_object import ENCODER, GoalObjectHead
 
 
 def scene_pairs(scene, encoder, image_size: int, cache_root) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
@@ -22,7 +22,7 @@ def scene_pairs(scene, encoder, image_size: int, cache_root) -> tuple[torch.Tens
 
     from nolo.model.encoders import FeatureCache, encode_frames, resize_frames
 
-    feats = FeatureCache(cache_root).get(scene, "efficientnet_lite0", image_size, None, encoder=encoder,
+    feats = FeatureCache(cache_root).get(scene, ENCODER, image_size, None, encoder=encoder,
                                          log=lambda *_: None).float()
     mean = feats.mean(0)
     goals = scene.goals
@@ -57,9 +57,12 @@ def train_goal_object_head(datasets, out, steps: int = 1500, seed: int = 0, spli
     scenes = [(root, s) for root in datasets for s in Dataset(root).scenes(split=split)]
     if not scenes:
         raise ValueError(f"no {split or 'annotated'} scenes in {', '.join(map(str, datasets))}")
+    scenes = [(root, s) for root, s in scenes if s.goals]  # a scene without goal images has nothing to learn from
+    if not scenes:
+        raise ValueError(f"no {split or ''} scene of {', '.join(map(str, datasets))} has goal images (collect them with `nolo collect`)")
     torch.manual_seed(seed)
     rng = np.random.default_rng(seed)
-    encoder = build_goal_encoder("efficientnet_lite0", None)
+    encoder = build_goal_encoder(ENCODER, None)
     data = []
     for root, scene in tqdm(scenes, desc="goal-object features", leave=False):
         data.append(scene_pairs(scene, encoder, image_size, Path(root) / ".nolo_cache" / "features"))
@@ -84,7 +87,7 @@ def train_goal_object_head(datasets, out, steps: int = 1500, seed: int = 0, spli
         loss.backward()
         opt.step()
     head.eval()
-    summary = {"steps": steps, "seed": seed, "scenes": len(scenes), "image_size": image_size,
+    summary = {"steps": steps, "seed": seed, "scenes": len(scenes), "encoder": ENCODER, "image_size": image_size,
                "final_loss": round(float(loss.detach()), 4)}
     out.parent.mkdir(parents=True, exist_ok=True)
     tmp = out.with_name(out.name + f".{os.getpid()}.tmp")
