@@ -415,6 +415,9 @@ def train_object(
     seed: int = typer.Option(0, help="Seed of the initialisation and the draws."),
     split: str = typer.Option("train", help="Scenes of this split of every dataset."),
     image_size: int = typer.Option(128, help="Side (px) frames are resized to before the frozen encoder: the place model's (32..512)."),
+    near_views: int = typer.Option(40, help="Views rendered near each goal object of a scene, facing it (0 with --random-views 0: the video frames alone)."),
+    random_views: int = typer.Option(240, help="Views rendered anywhere in each scene."),
+    rendered_share: float = typer.Option(0.5, help="Share of each goal's views in a batch that are rendered ones (0..1)."),
 ) -> None:
     """Train the goal-object head behind NOLO-H's STOP (`stop_object`) on annotated scenes."""
     from nolo.data.dataset import DatasetError
@@ -424,11 +427,16 @@ def train_object(
     try:
         check_int("--steps", steps, 1)
         check_int("--image-size", image_size, 32, 512)
+        check_int("--near-views", near_views, 0)
+        check_int("--random-views", random_views, 0)
+        if not 0.0 <= rendered_share <= 1.0:
+            raise ValueError(f"--rendered-share must be in [0, 1], got {rendered_share}")
         for d in data:
             if not d.is_dir():
                 raise ValueError(f"dataset folder not found: {d}")
         check_output_file(out, "--out")
-        train_goal_object_head([str(d) for d in data], out, steps=steps, seed=seed, split=split, image_size=image_size)
+        train_goal_object_head([str(d) for d in data], out, steps=steps, seed=seed, split=split, image_size=image_size,
+                               near_views=near_views, random_views=random_views, rendered_share=rendered_share)
     except (ValueError, DatasetError) as exc:
         _fail(str(exc))
 

@@ -4,6 +4,7 @@ import dataclasses
 
 import numpy as np
 import pytest
+import torch
 
 from nolo.data.dataset import Dataset
 from tests.helpers.floor_plans import box, make_spec, room
@@ -528,6 +529,25 @@ def test_the_goal_detector_is_sure_of_the_goal_s_views_and_stops_after_a_run_of_
         HierarchicalNavigator(place_model[0], goal_detector=8, stop_detect_steps=0)
 
 
+def test_rendered_object_views_face_their_objects_and_are_cached(sim, two_room_data, tmp_path):
+    """`render_views`: the views rendered near a goal object show it far more often than the views
+    from anywhere, its labels are the simulator's, and a second call reads the cache (no simulator)."""
+    from nolo.model.encoders import build_goal_encoder
+    from nolo.training.goal_object import render_views
+
+    scene = Dataset(two_room_data).scenes()[0]
+    encoder = build_goal_encoder("efficientnet_lite0", None)
+    ids = sorted({g.object_id for g in scene.goals})
+    feats, labels = render_views(scene, sim, encoder, 64, tmp_path, near_per_object=10, random_views=30)
+    assert feats.shape == (10 * len(ids) + 30, 1280) and labels.shape[:2] == (10 * len(ids) + 30, len(scene.objects))
+    near = np.mean([labels[10 * i:10 * (i + 1), oid, 0].float().mean() for i, oid in enumerate(ids)])
+    anywhere = labels[-30:, ids, 0].float().mean()
+    assert near >= 0.5 and near > anywhere + 0.2
+    assert bool((labels[..., 1] <= labels[..., 0]).all())  # inside the success region implies visible
+    again = render_views(scene, None, encoder, 64, tmp_path, near_per_object=10, random_views=30)
+    assert torch.equal(again[0], feats) and torch.equal(again[1], labels)
+
+
 def test_goal_object_head_trains_on_the_annotations_and_stops_in_the_success_region(place_model, two_room_data, tmp_path):
     """The goal-object head (nolo.model.goal_object): trained on the scenes' object annotations tells the
     frames that show the goal's object from the rest, and `stop_object` STOPs on a view it puts
@@ -542,8 +562,9 @@ def test_goal_object_head_trains_on_the_annotations_and_stops_in_the_success_reg
     from nolo.training.goal_object import scene_pairs, train_goal_object_head
 
     path = tmp_path / "object.safetensors"
-    summary = train_goal_object_head([two_room_data], path, steps=100, seed=0, split=None, image_size=64, log=lambda *_: None)
-    assert summary["scenes"] == 1 and summary["image_size"] == 64
+    summary = train_goal_object_head([two_room_data], path, steps=100, seed=0, split=None, image_size=64,
+                                     near_views=8, random_views=24, log=lambda *_: None)
+    assert summary["scenes"] == 1 and summary["image_size"] == 64 and summary["near_views"] == 8
     head = load_goal_object_head(path)
     scene = Dataset(two_room_data).scenes()[0]
     views, goals, labels = scene_pairs(scene, build_goal_encoder("efficientnet_lite0", None), 64,
@@ -558,6 +579,13 @@ def test_goal_object_head_trains_on_the_annotations_and_stops_in_the_success_reg
     assert nav.act(frames[outside]) != Action.STOP and nav.trace[-1]["object_region"] < 0.5
     nav.executed(int(Action.TURN_LEFT))
     assert nav.act(frames[inside]) == Action.STOP and nav.trace[-1]["object_region"] >= 0.5
+    two = HierarchicalNavigator(place_model[0], object_head=str(path), stop_object=0.5, stop_object_views=2)
+    two.reset(frames, scene.goal_image(scene.goals[0]), lab.actions, context_static=lab.static, seed=0)
+    assert two.act(frames[inside]) != Action.STOP  # one sure view is not yet two in a row
+    two.executed(int(Action.TURN_LEFT))
+    assert two.act(frames[inside]) == Action.STOP
+    with pytest.raises(ValueError, match="stop_object_views must be >= 1"):
+        HierarchicalNavigator(place_model[0], object_head=str(path), stop_object=0.5, stop_object_views=0)
     with pytest.raises(ValueError, match="needs an object_head"):
         HierarchicalNavigator(place_model[0], stop_object=0.5)
     with pytest.raises(ValueError, match="object_arrive_steps must be >= 0"):

@@ -122,6 +122,13 @@ class SceneSpec:
     def to_dict(self) -> dict:
         return asdict(self)
 
+    @classmethod
+    def from_dict(cls, d: dict) -> SceneSpec:
+        """The spec `to_dict` wrote (meta.json's "scene"): a hand-made house loads as a generated one."""
+        return cls(d["family"], int(d["topology"]), int(d["layout"]), tuple(RoomSpec(**r) for r in d["rooms"]),
+                   tuple(DoorSpec(**r) for r in d["doors"]), tuple(ObjectSpec(**o) for o in d["objects"]),
+                   d.get("split", ""))
+
 
 # --------------------------------------------------------------------------- families
 
