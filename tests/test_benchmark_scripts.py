@@ -492,6 +492,31 @@ def test_stop_rules_scores_the_goal_detector_on_views_in_a_row(tmp_path):
     assert "whose goal_detect stays below 0.9 there: 1 of 2" in out.stdout
 
 
+def test_stop_rules_scores_the_goal_object_head_with_its_cosine_gate(tmp_path):
+    import json
+
+    probe = load_probe("stop_rules.py")
+    dump = tmp_path / "object.jsonl"
+    # (inside, object_region, goal_cos): a look-alike the head is sure of once, at a low cosine;
+    # then the goal, sure on two views in a row
+    episodes = {"a": [(False, 0.9, 0.1), (False, 0.2, 0.2), (True, 0.8, 0.5), (True, 0.9, 0.6)],
+                "b": [(False, 0.1, 0.1), (True, 0.6, 0.6)]}
+    with open(dump, "w") as f:
+        for name, steps in episodes.items():
+            for k, (inside, region, cos) in enumerate(steps):
+                f.write(json.dumps({"episode": name, "step": k, "mode": "navigate", "inside": inside, "p_stop": 0.1,
+                                    "p_near": 0.1, "goal_cos": cos, "object_region": region}) + "\n")
+    read = probe.read_episodes(dump)
+    rules = dict(probe.rules(object_head=True))
+    assert probe.score(read, rules["object_region >= 0.8"]) == (0, 1)  # the look-alike first
+    assert probe.score(read, rules["object_region >= 0.8 and goal_cos >= 0.3"]) == (1, 0)
+    assert probe.score(read, rules["object_region >= 0.75 on 2 views in a row"]) == (1, 0)
+    out = run_script("stop_rules.py", dump, "--max-false", "0", "--top", "1000")
+    assert out.returncode == 0, out.stderr
+    assert "| object_region >= 0.5 and goal_cos >= 0.3 | 100.0% (2) | 0.0% (0) | 1.00 |" in out.stdout
+    assert "whose object_region stays below 0.7 there: 1 of 2" in out.stdout
+
+
 def test_stop_rules_refuses_a_dump_made_with_stop_on(tmp_path):
     import json
 

@@ -164,7 +164,7 @@ def main(argv: list[str] | None = None) -> int:
                         goal_cos=t["goal_cos"], blocked=bool(t["blocked"]), action=int(a), localised=right,
                         particles_right=particles_right, particles_margin=round(min(float(margin), 99.0), 2),
                         reachable=reachable, view_match=t["view_match"], margin=t["margin"],
-                        **{k: t[k] for k in ("goal_detect",) if k in t})) + "\n")
+                        **{k: t[k] for k in ("goal_detect", "object_region") if k in t})) + "\n")
                 if a == 3:
                     stopped_in, stopped_out = inside, not inside
                     success = inside

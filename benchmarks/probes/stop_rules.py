@@ -7,9 +7,11 @@
 A STOP only ends an episode: up to the step where a rule would first fire, the episode is the
 one the run without STOP recorded. So every rule that STOPs at once on the navigator's own
 per-step signals (P(goal view within 1 step) `p_stop`, within 5 `p_near`, the view's
-centred-feature cosine to the goal image `goal_cos`, and in a dump made with `--set
+centred-feature cosine to the goal image `goal_cos`, in a dump made with `--set
 goal_detector=32` the goal detector's probability `goal_detect`, alone, on k views in a row,
-or with `p_near`) is scored exactly from that one dump: its
+or with `p_near`, and in one made with `--set object_head=F` the goal-object head's
+P(in the success region) `object_region` on k views in a row, alone or with a cosine gate:
+`stop_object`, `stop_object_views`, `stop_object_cos`) is scored exactly from that one dump: its
 STOP succeeds when that step's pose is in the goal's success region (the Habitat rule), and is
 a false STOP otherwise. The share of episodes that ever enter the region is what the same run
 reaches under the paper's rule, the ceiling of any STOP.
@@ -33,6 +35,9 @@ import numpy as np
 
 SIGNALS = ("p_stop", "p_near", "goal_cos")
 DETECTOR = "goal_detect"  # the goal detector's probability, in dumps made with goal_detector on
+OBJECT = "object_region"  # the goal-object head's P(in the success region), in dumps made with object_head on
+OBJECT_THRESHOLDS = (0.5, 0.6, 0.65, 0.7, 0.75, 0.8, 0.85, 0.9, 0.95)
+OBJECT_COSINES = (-1.0, 0.2, 0.3, 0.4)
 THRESHOLDS = tuple(round(t, 2) for t in np.arange(0.3, 1.0, 0.05))
 DETECTOR_THRESHOLDS = (0.5, 0.7, 0.8, 0.9, 0.95, 0.98, 0.99, 0.995, 0.999)
 COSINES = (0.4, 0.5, 0.55, 0.6, 0.65, 0.7, 0.75)
@@ -83,9 +88,10 @@ def in_a_row(fires: np.ndarray, k: int) -> np.ndarray:
     return run >= k
 
 
-def rules(detector: bool = False):
+def rules(detector: bool = False, object_head: bool = False):
     """(name, fires) of every rule tried: one signal above a threshold, and P(stop) and the
-    cosine together; with ``detector``, the goal detector alone and with P(near) too."""
+    cosine together; with ``detector``, the goal detector alone and with P(near) too; with
+    ``object_head``, the goal-object head on k views in a row, with and without a cosine gate."""
     for key, t in itertools.product(SIGNALS, THRESHOLDS):
         yield f"{key} >= {t:g}", lambda s, key=key, t=t: signal(s, key) >= t
     for t, c in itertools.product(THRESHOLDS, COSINES):
@@ -99,6 +105,10 @@ def rules(detector: bool = False):
             for t in THRESHOLDS:
                 yield (f"{DETECTOR} >= {d:g} and p_near >= {t:g}",
                        lambda s, d=d, t=t: (signal(s, DETECTOR) >= d) & (signal(s, "p_near") >= t))
+    if object_head:
+        for t, c, k in itertools.product(OBJECT_THRESHOLDS, OBJECT_COSINES, (1, 2, 3)):
+            name = f"{OBJECT} >= {t:g}" + ("" if c < -0.5 else f" and goal_cos >= {c:g}") + ("" if k == 1 else f" on {k} views in a row")
+            yield name, lambda s, t=t, c=c, k=k: in_a_row((signal(s, OBJECT) >= t) & (signal(s, "goal_cos") >= c), k)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -120,7 +130,8 @@ def main(argv: list[str] | None = None) -> int:
     print(f"{n} episodes, {sum(len(s) for s in episodes.values())} steps; {ceiling} enter the success region "
           f"({ceiling / n:.1%}: the paper's rule, the ceiling of any STOP)")
     detector = all(DETECTOR in s for steps in episodes.values() for s in steps)
-    scored = [(name, *score(episodes, fires)) for name, fires in rules(detector)]
+    object_head = all(OBJECT in s for steps in episodes.values() for s in steps)
+    scored = [(name, *score(episodes, fires)) for name, fires in rules(detector, object_head)]
     within = sorted((r for r in scored if r[2] <= args.max_false * n), key=lambda r: (-r[1], r[2]))
     print("\n| rule (STOP at the first step where) | SR under the Habitat rule | false STOPs | x the paper's rule |")
     print("|---|---|---|---|")
@@ -132,12 +143,14 @@ def main(argv: list[str] | None = None) -> int:
     for t in (0.5, 0.7, 0.8):
         low = sum(m < t for m in inside_max)
         print(f"episodes in the region whose p_stop stays below {t:g} there: {low} of {len(inside_max)}")
-    if detector:
-        inside_max = [max(float(s[DETECTOR]) for s in steps if s["inside"]) for steps in episodes.values()
+    for key, present, levels in ((DETECTOR, detector, (0.5, 0.9, 0.99)), (OBJECT, object_head, (0.5, 0.7, 0.9))):
+        if not present:
+            continue
+        inside_max = [max(float(s[key]) for s in steps if s["inside"]) for steps in episodes.values()
                       if any(s["inside"] for s in steps)]
-        for t in (0.5, 0.9, 0.99):
+        for t in levels:
             low = sum(m < t for m in inside_max)
-            print(f"episodes in the region whose {DETECTOR} stays below {t:g} there: {low} of {len(inside_max)}")
+            print(f"episodes in the region whose {key} stays below {t:g} there: {low} of {len(inside_max)}")
     return 0
 
 

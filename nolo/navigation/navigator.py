@@ -223,6 +223,8 @@ class NavigatorConfig:
     starts with 5.2 % false STOPs, against 25.2 % for the goal detector (3 seeds; docs/results.md)."""
     stop_object_cos: float = -1.0
     """The cosine gate of `stop_object` (-1: none)."""
+    stop_object_views: int = 1
+    """Views in a row that must pass `stop_object` (and its cosine gate) before it fires."""
     object_arrive_steps: int = 0
     """Steps straight on after `stop_object` fires, before the STOP: the head is sure from 1-2 m,
     the success region ends at 1 m."""
@@ -420,6 +422,8 @@ class HierarchicalNavigator:
         if cfg.stall_window < 2 or cfg.escape_steps < 0 or cfg.goal_temperature <= 0 or cfg.arrive_steps < 0:
             raise ValueError(f"need stall_window >= 2, escape_steps >= 0, goal_temperature > 0 and arrive_steps >= 0, "
                              f"got {cfg.stall_window}, {cfg.escape_steps}, {cfg.goal_temperature}, {cfg.arrive_steps}")
+        if cfg.stop_object_views < 1:
+            raise ValueError(f"stop_object_views must be >= 1, got {cfg.stop_object_views}")
         if cfg.object_arrive_steps < 0:
             raise ValueError(f"object_arrive_steps must be >= 0, got {cfg.object_arrive_steps}")
         check_localiser(cfg.localiser)
@@ -726,6 +730,7 @@ class HierarchicalNavigator:
             self.localiser.reset()
         self.last_action = None
         self.detect_run = 0  # views in a row the goal detector was sure of (`stop_detect`)
+        self.object_run = 0  # views in a row that passed `stop_object`
         self.last_small = None
         self.last_frame, self.last_features = None, None
         self.disagree = 0
@@ -963,6 +968,8 @@ class HierarchicalNavigator:
         if self.object_head is not None:
             logit = self.object_head(unit[None], self.goal_unit[None])[0, 1]
             step["object_region"] = round(float(torch.sigmoid(logit)), 4)
+            sure = step["object_region"] >= self.cfg.stop_object and goal_cos >= self.cfg.stop_object_cos
+            self.object_run = self.object_run + 1 if sure else 0
         if self.detector is not None:
             w, b = self.detector
             step["goal_detect"] = round(float(1 / (1 + np.exp(-(float(unit.numpy() @ w) + b)))), 4)
@@ -1041,8 +1048,7 @@ class HierarchicalNavigator:
             return int(Action.STOP), "stop"
         if self.arriving < 0 and goal_cos >= cfg.stop_cosine:
             self.arriving = cfg.arrive_steps
-        if (self.arriving < 0 and step.get("object_region", 0.0) >= cfg.stop_object
-                and goal_cos >= cfg.stop_object_cos):
+        if self.arriving < 0 and self.object_run >= cfg.stop_object_views:
             self.arriving = cfg.object_arrive_steps
         if self.arriving >= 0:  # the goal view matched: a few steps closer, then STOP
             if self.arriving == 0 or blocked:
