@@ -379,6 +379,9 @@ def test_clear_errors_come_before_any_folder_or_file(test_dataset, tmp_path):
         (["train-object", "--data", test_dataset, "--out", out / "o.safetensors", "--steps", "0"], "--steps must be >= 1"),
         (["train-object", "--data", test_dataset, "--out", out / "o.safetensors", "--split", "nope"], "no nope scenes in"),
         (["train-object", "--data", out / "missing", "--out", out / "o.safetensors"], "dataset folder not found"),
+        (["train-object", "--data", test_dataset, "--out", out / "o.safetensors", "--rendered-share", "1.5"],
+         "--rendered-share must be in [0, 1]"),
+        (["train-object", "--data", test_dataset, "--out", out / "o.safetensors", "--near-views", "-1"], "--near-views must be >= 0"),
     ]
     for args, match in cases:
         assert_one_line_error(args, match=match)
