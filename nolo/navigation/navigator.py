@@ -219,9 +219,10 @@ class NavigatorConfig:
     """With `object_head`: arrive (`object_arrive_steps` more steps straight on, then STOP) when
     its P(in the success region) reaches this and the view's centred cosine to the goal image
     reaches `stop_object_cos`, on `stop_object_views` views in a row (above 1, the default: never).
-    For the Habitat rule (`--success stop`) 0.7 with stop_object_views=2 and a head trained on
-    rendered views too (`nolo train-object`'s default): 46.7 % of the README's random starts with
-    5.2 % false STOPs, 45.2 % of the held-out ones with 13.3 % (3 seeds; docs/results.md)."""
+    For the Habitat rule (`--success stop`) 0.7 with stop_object_cos=0.3, stop_object_views=2
+    and a head trained on rendered views too (`nolo train-object`'s default): 43.7 % of the
+    README's random starts with 4.4 % false STOPs, 48.1 % of the held-out ones with 7.4 %
+    (3 seeds; docs/results.md)."""
     stop_object_cos: float = -1.0
     """The cosine gate of `stop_object` (-1: none)."""
     stop_object_views: int = 1
