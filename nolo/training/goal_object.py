@@ -18,21 +18,21 @@ import torch
 from nolo.model.goal_object import ENCODER, GoalObjectHead
 
 
-def _video_features(scene, encoder, image_size: int, cache_root) -> torch.Tensor:
-    from nolo.model.encoders import FeatureCache
-
-    return FeatureCache(cache_root).get(scene, ENCODER, image_size, None, encoder=encoder, log=lambda *_: None).float()
-
-
 def scene_pairs(scene, encoder, image_size: int, cache_root) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """One scene's training material: its frames' centred unit features (N, D), its goal images'
     (G, D), centred on the same video mean, and the annotations (G, N, 2): the goal's object in
     the frame, the frame inside the object's success region."""
+    return _scene_material(scene, encoder, image_size, cache_root)[:3]
+
+
+def _scene_material(scene, encoder, image_size: int, cache_root):
+    """`scene_pairs` and the video's mean feature they were centred on."""
     import numpy as np
 
-    from nolo.model.encoders import encode_frames, resize_frames
+    from nolo.model.encoders import FeatureCache, encode_frames, resize_frames
 
-    feats = _video_features(scene, encoder, image_size, cache_root)
+    feats = FeatureCache(cache_root).get(scene, ENCODER, image_size, None, encoder=encoder,
+                                         log=lambda *_: None).float()
     mean = feats.mean(0)
     goals = scene.goals
     images = np.stack([scene.goal_image(g) for g in goals])
@@ -40,7 +40,7 @@ def scene_pairs(scene, encoder, image_size: int, cache_root) -> tuple[torch.Tens
     cols = [scene.object_column(g.object_id) for g in goals]
     labels = np.stack([scene.visible()[:, cols].T, scene.success_region()[:, cols].T], -1)
     unit = torch.nn.functional.normalize
-    return unit(feats - mean, dim=1), unit(goal_feats - mean, dim=1), torch.from_numpy(labels)
+    return unit(feats - mean, dim=1), unit(goal_feats - mean, dim=1), torch.from_numpy(labels), mean
 
 
 NEAR_DISTANCE = 2.5
@@ -62,7 +62,7 @@ def _scene_spec(scene):
 def render_views(scene, sim, encoder, image_size: int, cache_root, near_per_object: int = 40,
                  random_views: int = 240, seed: int = 0) -> tuple[torch.Tensor, torch.Tensor]:
     """Annotated views of a scene that its video does not have, rendered by ``sim`` (a simulator
-    of the scene's backend and camera): for every goal object ``near_per_object`` views from
+    of the scene's backend and camera; not touched when the views are cached): for every goal object ``near_per_object`` views from
     random free places within `NEAR_DISTANCE` of it, facing it give or take one radian, and
     ``random_views`` from anywhere at any heading. Returns their frozen features (R, D), not
     centred, and the simulator's labels (R, M, 2) per object id: visible, inside its success
@@ -148,6 +148,8 @@ def train_goal_object_head(datasets, out, steps: int = 1500, seed: int = 0, spli
         raise ValueError(f"no {split or ''} scene of {', '.join(map(str, datasets))} has goal images (collect them with `nolo collect`)")
     if not 0.0 <= rendered_share <= 1.0:
         raise ValueError(f"rendered_share must be in [0, 1], got {rendered_share}")
+    if near_views < 0 or random_views < 0:
+        raise ValueError(f"near_views and random_views must be >= 0, got {near_views} and {random_views}")
     render = rendered_share > 0 and (near_views > 0 or random_views > 0)
     torch.manual_seed(seed)
     rng = np.random.default_rng(seed)
@@ -157,7 +159,7 @@ def train_goal_object_head(datasets, out, steps: int = 1500, seed: int = 0, spli
     try:
         for root, scene in tqdm(scenes, desc="goal-object views", leave=False):
             cache = Path(root) / ".nolo_cache"
-            frames, goal_feats, labels = scene_pairs(scene, encoder, image_size, cache / "features")
+            frames, goal_feats, labels, mean = _scene_material(scene, encoder, image_size, cache / "features")
             rendered = None
             if render:
                 key = (scene.backend, json.dumps(scene.meta.get("simulator"), sort_keys=True))
@@ -165,7 +167,6 @@ def train_goal_object_head(datasets, out, steps: int = 1500, seed: int = 0, spli
                     sims[key] = make_simulator(scene.backend, scene.simulator_config)
                 feats, rlabels = render_views(scene, sims[key], encoder, image_size, cache / "object_views",
                                               near_views, random_views, seed=0)
-                mean = _video_features(scene, encoder, image_size, cache / "features").mean(0)
                 ids = [g.object_id for g in scene.goals]
                 rendered = (unit(feats - mean, dim=1), rlabels[:, ids].permute(1, 0, 2))
             data.append((frames, goal_feats, labels, rendered))
